@@ -1,0 +1,303 @@
+"""The main job: the paper's Table 2 protocol for IM-Q-ELM and its plain-RL ablation over
+many seeds, as one batched job per algorithm.
+
+    python -m benchmarks.sweep                      # 256 seeds, im-q-elm and q-elm, robot
+    python -m benchmarks.sweep --env cartpole --seeds 64 --out results/cartpole
+    python -m benchmarks.sweep --set agent.xi=0.2 --set protocol.max_failures=50
+
+Writes ``<out>/results.json`` (updated after each algorithm, so an interrupted sweep keeps
+what finished) and prints a Table-2-style table beside the paper's published rows.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+#: Table 2 of the paper, as published (attempt budget in steps, balance time, success)
+PAPER_TABLE2 = [
+    {"row": "paper: IM-Q-ELM", "attempt_steps": 15000, "balance_time_s": 3.0,
+     "success_rate": 1.00, "failures_mean": 65},
+    {"row": "paper: literature [8]", "attempt_steps": 10000, "balance_time_s": 4.5,
+     "success_rate": 0.89, "failures_mean": None},
+    {"row": "paper: literature [10]", "attempt_steps": 1000, "balance_time_s": 9.0,
+     "success_rate": 0.97, "failures_mean": None},
+]
+
+
+class UsageError(Exception):
+    pass
+
+
+def parse_args(argv):
+    from imqelm_jax.config import ALGOS, PRESETS
+
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.sweep", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--env", default="twip", help="environment name (twip, cartpole)")
+    ap.add_argument("--seeds", default="256", help="number of runs per algorithm (>= 1)")
+    ap.add_argument("--algos", default="im-q-elm,q-elm",
+                    help=f"comma-separated algorithms, or 'all' ({', '.join(ALGOS)})")
+    ap.add_argument("--preset", default="paper", help=f"config preset ({', '.join(PRESETS)})")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="override a config field, e.g. agent.xi=0.2 or protocol.max_failures=50")
+    ap.add_argument("--env-set", action="append", default=[], metavar="PARAM=VALUE",
+                    help="override an environment parameter, e.g. max_force=3.0")
+    ap.add_argument("--seed", default="0", help="base PRNG seed; run i uses fold_in(seed, i)")
+    ap.add_argument("--out", default="results", help="output folder for results.json")
+    ap.add_argument("--quiet", action="store_true", help="no progress bar")
+    return ap.parse_args(argv)
+
+
+def _positive_int(name, text, lo=1, hi=1_000_000):
+    try:
+        value = int(text)
+    except (TypeError, ValueError):
+        raise UsageError(f"{name} must be an integer in [{lo}, {hi}], got {text!r}") from None
+    if not lo <= value <= hi:
+        raise UsageError(f"{name} must be an integer in [{lo}, {hi}], got {value}")
+    return value
+
+
+def build_configs(args):
+    """CLI arguments -> {algo: Config}, validated (raises ConfigError / UsageError)."""
+    from imqelm_jax import config as C
+
+    n = _positive_int("--seeds", args.seeds)
+    _positive_int("--seed", args.seed, 0, 2**31 - 1)
+    base = C.preset(args.preset)
+    base = replace(base, env=args.env)
+    overrides = {}
+    for item in args.set:
+        if "=" not in item:
+            raise UsageError(f"--set takes FIELD=VALUE, got {item!r}")
+        k, v = item.split("=", 1)
+        overrides[k.strip()] = v.strip()
+    base = C.with_overrides(base, overrides)
+    env_over = []
+    for item in args.env_set:
+        if "=" not in item:
+            raise UsageError(f"--env-set takes PARAM=VALUE, got {item!r}")
+        k, v = item.split("=", 1)
+        try:
+            env_over.append((k.strip(), float(v)))
+        except ValueError:
+            raise UsageError(f"--env-set {k.strip()} must be a number, got {v!r}") from None
+    base = replace(base, env_overrides=tuple(env_over))
+    algos = list(C.ALGOS) if args.algos == "all" else [a.strip() for a in args.algos.split(",")]
+    if not algos or any(not a for a in algos):
+        raise UsageError("--algos must name at least one algorithm")
+    cfgs = {}
+    for a in algos:
+        if a not in C.ALGOS:
+            raise C.ConfigError(f"algo must be one of {', '.join(C.ALGOS)}; got {a!r}")
+        cfgs[a] = C.validate(C.for_algo(base, a))
+    _check_env_overrides(base)
+    return n, cfgs
+
+
+def _check_env_overrides(cfg):
+    import envs
+    from imqelm_jax import config as C
+    from imqelm_jax.protocol import env_params
+
+    params = envs.make(cfg.env).default_params()
+    names = set(params.__dataclass_fields__)
+    for k, v in cfg.env_overrides:
+        if k not in names:
+            raise C.ConfigError(f"unknown {cfg.env} parameter {k!r}; "
+                                f"known: {', '.join(sorted(names))}")
+        if not math.isfinite(v):
+            raise C.ConfigError(f"env parameter {k} must be finite, got {v}")
+    env_params(cfg)
+
+
+def run_algo(cfg, n_runs: int, seed: int, progress: bool = True):
+    """One algorithm over ``n_runs`` seeds. Returns (summary dict, per-run dict, state)."""
+    import jax
+    import jax.numpy as jnp
+
+    from imqelm_jax import protocol, stats
+
+    env, params = protocol.env_params(cfg)
+    runner = protocol.make_runner(cfg, params)
+    base = jax.random.PRNGKey(seed)
+    keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(n_runs))
+
+    t0 = time.perf_counter()
+    state = runner.init(keys)
+    chunk = runner.chunk.lower(state, jnp.asarray(0, jnp.int32)).compile()
+    compile_s = time.perf_counter() - t0
+    runner = runner._replace(chunk=chunk)
+
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=n_runs, desc=f"{cfg.algo:>10s}", unit="run", leave=True,
+                   file=sys.stderr, dynamic_ncols=True)
+
+    def on_chunk(st, i):
+        if bar is not None:
+            d = int(jnp.sum(st.done))
+            bar.n = d
+            bar.set_postfix(steps=f"{i * cfg.protocol.chunk_steps}",
+                            ok=int(jnp.sum(st.success)))
+            bar.refresh()
+
+    t1 = time.perf_counter()
+    state = protocol.run_batch(runner, keys, state=state, on_chunk=on_chunk)
+    jax.block_until_ready(state.t)
+    run_s = time.perf_counter() - t1
+    if bar is not None:
+        bar.close()
+
+    per_run = protocol.summarize_runs(state, cfg, float(params.dt))
+    summary = stats.summarize(per_run["success"], per_run["failures_before_success"],
+                              per_run["balance_time_s"], per_run["steps"])
+    summary.update({
+        "wall_s": compile_s + run_s,
+        "compile_s": compile_s,
+        "run_s": run_s,
+        "agent_steps_per_s": float(per_run["steps"].sum() / run_s) if run_s > 0 else math.nan,
+        "nonfinite_failures": int(per_run["nonfinite_failures"].sum()),
+        "runs_with_nonfinite": int((per_run["nonfinite_failures"] > 0).sum()),
+        "unfinished_runs": int((~per_run["done"]).sum()),
+    })
+    return summary, per_run, state
+
+
+def format_table(results: dict, n_runs: int, env: str) -> str:
+    cols = ["algorithm", "attempt", "success", "95% CI", "fails med", "fails mean [95% CI]",
+            "balance s", "steps med", "wall s", "agent-steps/s"]
+    rows = []
+    for name, r in results.items():
+        ci = r["success_rate_ci95"]
+        fm = r["failures_mean_ci95"]
+        rows.append([
+            name, str(r["attempt_steps"]), f"{100 * r['success_rate']:.1f} %",
+            f"[{100 * ci[0]:.0f}, {100 * ci[1]:.0f}] %",
+            _num(r["failures_median"]),
+            f"{_num(r['failures_mean'])} [{_num(fm[0])}, {_num(fm[1])}]",
+            _num(r["balance_time_s_median"], 2), _num(r["steps_median"]),
+            f"{r['wall_s']:.1f}", f"{r['agent_steps_per_s'] / 1e6:.2f} M",
+        ])
+    for p in PAPER_TABLE2:
+        rows.append([p["row"], str(p["attempt_steps"]), f"{100 * p['success_rate']:.0f} %", "-",
+                     "-", _num(p["failures_mean"]) if p["failures_mean"] else "-",
+                     f"~{p['balance_time_s']}", "-", "-", "-"])
+    widths = [max(len(c), *(len(r[i]) for r in rows)) for i, c in enumerate(cols)]
+    line = lambda cells: "  ".join(c.ljust(w) for c, w in zip(cells, widths, strict=False))  # noqa: E731
+    out = [f"Table 2 protocol on {env}, {n_runs} runs per algorithm "
+           "(failures and balance time over successful runs)", line(cols),
+           line(["-" * w for w in widths])]
+    out += [line(r) for r in rows]
+    return "\n".join(out)
+
+
+def _num(x, digits=1):
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "-"
+    return f"{x:.{digits}f}"
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, (np.floating, float)):
+        return None if not math.isfinite(float(x)) else float(x)
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, np.bool_):
+        return bool(x)
+    return x
+
+
+def write_json(path: Path, obj) -> None:
+    """Atomic write: a crash mid-write never leaves a truncated results.json."""
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(_jsonable(obj), indent=1))
+    os.replace(tmp, path)
+
+
+def main(argv=None) -> int:
+    from imqelm_jax import config as C
+    from imqelm_jax import stats
+
+    try:
+        args = parse_args(argv)
+        n_runs, cfgs = build_configs(args)
+    except (C.ConfigError, UsageError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+    import jax
+
+    from imqelm_jax.protocol import env_params
+
+    out = Path(args.out).absolute()
+    out.mkdir(parents=True, exist_ok=True)
+    first = next(iter(cfgs.values()))
+    _, params = env_params(first)
+    doc = {
+        "env": first.env,
+        "n_runs": n_runs,
+        "seed": int(args.seed),
+        "jax_version": jax.__version__,
+        "devices": [str(d) for d in jax.devices()],
+        "env_params": {k: float(v) if np.ndim(v) == 0 else np.asarray(v).tolist()
+                       for k, v in vars(params).items() if not k.startswith("_")},
+        "paper_table2": PAPER_TABLE2,
+        "configs": {a: C.to_dict(c) for a, c in cfgs.items()},
+        "algorithms": {},
+        "comparisons": {},
+    }
+    per_runs = {}
+    for name, cfg in cfgs.items():
+        summary, per_run, _ = run_algo(cfg, n_runs, int(args.seed), progress=not args.quiet)
+        summary["attempt_steps"] = cfg.protocol.success_steps
+        summary["max_failures"] = cfg.protocol.max_failures
+        per_runs[name] = per_run
+        doc["algorithms"][name] = {**summary, "per_run": per_run}
+        if "im-q-elm" in per_runs and "q-elm" in per_runs:
+            a, b = per_runs["im-q-elm"], per_runs["q-elm"]
+            cap = cfg.protocol.max_failures + 1
+            doc["comparisons"]["im-q-elm minus q-elm"] = stats.paired_difference(
+                a["success"], b["success"],
+                np.where(a["success"], a["failures"], cap),
+                np.where(b["success"], b["failures"], cap))
+        write_json(out / "results.json", doc)
+
+    table = format_table({k: {kk: vv for kk, vv in v.items() if kk != "per_run"}
+                          for k, v in doc["algorithms"].items()}, n_runs, first.env)
+    print(table)
+    for k, v in doc["comparisons"].items():
+        print(f"\n{k} (same seeds): success rate {100 * v['success_rate_diff']:+.1f} pts "
+              f"[{100 * v['success_rate_diff_ci95'][0]:+.1f}, "
+              f"{100 * v['success_rate_diff_ci95'][1]:+.1f}]; median failures "
+              f"{v['failures_median_diff']:+.1f} [{v['failures_median_diff_ci95'][0]:+.1f}, "
+              f"{v['failures_median_diff_ci95'][1]:+.1f}] (unsuccessful runs censored at "
+              f"the budget); McNemar p = {v['mcnemar_p']:.3g}")
+    for name, r in doc["algorithms"].items():
+        if r["nonfinite_failures"]:
+            print(f"warning: {name}: {r['nonfinite_failures']} falls came from a NaN/inf state "
+                  f"in {r['runs_with_nonfinite']} runs", file=sys.stderr)
+    (out / "table.txt").write_text(table + "\n")
+    print(f"\nwrote {out / 'results.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,314 @@
+"""Two-wheeled inverted pendulum (TWIP): the project's default environment.
+
+A nonlinear rigid-body model with three degrees of freedom -- body pitch ``theta``, wheel travel
+``x`` and yaw ``phi`` -- of a two-wheeled self-balancing robot, with the quantities of Table 1 of
+the paper (L, R, 2f, m, m_l = m_r, J_theta, J_phi, J_l = J_r, wheel frictions, motor torques
+M_l, M_r). Default values are those of the NXTway-GS robot (Y. Yamamoto, "NXTway-GS Model-Based
+Design -- Control of self-balancing two-wheeled robot built with LEGO Mindstorms NXT", 2008);
+the equations are derived in ``docs/envs.md``.
+
+Conventions
+-----------
+* ``theta`` > 0: the body leans toward +x. ``x``: travel of the axle midpoint along the heading,
+  ``x = R (theta_l + theta_r) / 2``; ``phi = R (theta_r - theta_l) / (2 f)`` (counter-clockwise
+  seen from above, so the right wheel runs faster in a positive turn).
+* Flat state vector ``y = [theta, theta_dot, x, x_dot, phi, phi_dot]``; its first four entries are
+  the observation, in the paper's order (section 4.1).
+* ``dynamics`` takes ``u = [M_l, M_r]``, the two motor torques (N m) acting between body and
+  wheel. ``step`` takes the driving force ``F`` (N) and applies ``M_l = M_r = F R / 2``;
+  ``step_torques`` takes the two torques, so yaw is driven by their difference.
+* The motors are torque sources: back-EMF is not modelled (see docs/envs.md).
+
+Everything is pure, unbatched, float32 and jit-able; ``jax.vmap`` batches over states, actions,
+keys and over the float fields of the params.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from envs.base import transition
+
+NAME = "twip"
+obs_size = 4
+
+_F32 = jnp.float32
+
+# --- NXTway-GS physical constants (Yamamoto 2008; listed in REFERENCES.md) ----------------------
+_G = 9.81  # gravity, m/s^2 (NXTway-GS report)
+_M_WHEEL = 0.03  # wheel mass m, kg (NXTway-GS report)
+_R_WHEEL = 0.04  # wheel radius R, m (NXTway-GS report)
+_M_BODY = 0.6  # body mass M, kg (NXTway-GS report)
+_W_BODY = 0.14  # body width W, m; the report uses W as the wheel track: phi = R/W (th_r - th_l)
+_D_BODY = 0.04  # body depth D, m (NXTway-GS report)
+_H_BODY = 0.144  # body height H, m (NXTway-GS report); L = H / 2
+_J_MOTOR = 1e-5  # DC motor inertia J_m, kg m^2 (NXTway-GS report)
+_GEAR = 1.0  # gear ratio n (NXTway-GS report)
+_F_M = 0.0022  # friction coefficient body <-> DC motor f_m, N m s/rad (NXTway-GS report)
+_F_W = 0.0  # friction coefficient wheel <-> floor f_w, N m s/rad (NXTway-GS report)
+
+
+@struct.dataclass
+class TWIPParams:
+    """Physical and task parameters. Every float is a pytree leaf (vmappable); see docs/envs.md.
+
+    Physical fields (SI units) use the paper's Table 1 symbols where it has one.
+    """
+
+    # physics
+    g: float = _G  # gravitational acceleration, m/s^2
+    m: float = _M_BODY  # body mass (Table 1: m), kg
+    m_w: float = _M_WHEEL  # mass of one wheel (Table 1: m_l = m_r), kg
+    R: float = _R_WHEEL  # wheel radius (Table 1: R), m
+    f: float = _W_BODY / 2  # half the track width (Table 1: 2f = wheel-to-wheel distance), m
+    L: float = _H_BODY / 2  # axle to body centre of mass (Table 1: L), m
+    J_theta: float = _M_BODY * (_H_BODY / 2) ** 2 / 3  # body pitch inertia about its CoM, kg m^2
+    J_phi: float = _M_BODY * (_W_BODY**2 + _D_BODY**2) / 12  # body yaw inertia about CoM (upright)
+    J_roll: float = _M_BODY * (_W_BODY**2 + _D_BODY**2) / 12  # fore-aft axis; = J_phi as NXTway-GS
+    J_w: float = _M_WHEEL * _R_WHEEL**2 / 2  # wheel inertia about the axle (Table 1: J_l = J_r)
+    J_wd: float = 0.0  # wheel inertia about a diameter (0 in the NXTway-GS model), kg m^2
+    J_m: float = _J_MOTOR  # motor rotor inertia, kg m^2
+    n: float = _GEAR  # gear ratio motor : wheel
+    f_m: float = _F_M  # viscous friction body <-> wheel (motor), N m s/rad
+    f_w: float = _F_W  # viscous friction wheel <-> floor, N m s/rad
+    # task
+    max_force: float = 2.0  # |F| limit, N (per-wheel torque limit max_force * R / 2)
+    dt: float = 0.01  # sampling time T, s (paper section 4.1)
+    theta_threshold: float = math.radians(12.0)  # fall when |theta| exceeds this, rad
+    x_threshold: float = 2.4  # leave the floor area when |x| exceeds this, m
+    reward_band: float = 0.025  # r = 0 when |theta| < reward_band else -1 (paper section 4.1)
+    init_theta: float = 0.05  # reset half-widths: uniform in [-w, w]
+    init_theta_dot: float = 0.05
+    init_x: float = 0.05
+    init_x_dot: float = 0.05
+    init_phi: float = 0.0
+    init_phi_dot: float = 0.0
+    substeps: int = struct.field(pytree_node=False, default=1)  # RK4 steps per dt (static)
+
+
+@struct.dataclass
+class TWIPState:
+    theta: jax.Array  # body pitch, rad
+    theta_dot: jax.Array  # rad/s
+    x: jax.Array  # wheel travel, m
+    x_dot: jax.Array  # m/s
+    phi: jax.Array  # yaw, rad
+    phi_dot: jax.Array  # rad/s
+    t: jax.Array  # steps taken in this trial (int32)
+
+
+def nxtway_params(
+    m=_M_BODY, m_w=_M_WHEEL, R=_R_WHEEL, W=_W_BODY, D=_D_BODY, H=_H_BODY, **overrides
+) -> TWIPParams:
+    """Params from the NXTway-GS geometry, with its inertia formulas (Yamamoto 2008).
+
+    ``L = H/2``, ``J_theta = m L^2 / 3``, ``J_phi = J_roll = m (W^2 + D^2) / 12``,
+    ``J_w = m_w R^2 / 2``, ``f = W / 2``. Works on arrays, so ``jax.vmap(lambda m:
+    nxtway_params(m=m))(masses)`` builds a batch of robots with consistent inertias. ``overrides``
+    replace any other field.
+    """
+    L = H / 2
+    J_phi = m * (W**2 + D**2) / 12
+    base = TWIPParams(
+        m=m,
+        m_w=m_w,
+        R=R,
+        f=W / 2,
+        L=L,
+        J_theta=m * L**2 / 3,
+        J_phi=J_phi,
+        J_roll=J_phi,
+        J_w=m_w * R**2 / 2,
+    )
+    return base.replace(**overrides)
+
+
+def default_params() -> TWIPParams:
+    return nxtway_params()
+
+
+# --- state <-> vector ----------------------------------------------------------------------------
+
+
+def to_vector(state: TWIPState) -> jax.Array:
+    """``[theta, theta_dot, x, x_dot, phi, phi_dot]`` as float32."""
+    return jnp.stack(
+        [state.theta, state.theta_dot, state.x, state.x_dot, state.phi, state.phi_dot]
+    ).astype(_F32)
+
+
+def from_vector(y: jax.Array, t) -> TWIPState:
+    y = jnp.asarray(y, _F32)
+    return TWIPState(
+        theta=y[0],
+        theta_dot=y[1],
+        x=y[2],
+        x_dot=y[3],
+        phi=y[4],
+        phi_dot=y[5],
+        t=jnp.asarray(t, jnp.int32),
+    )
+
+
+def observe(state: TWIPState) -> jax.Array:
+    """The paper's observation ``[theta, theta_dot, x, x_dot]`` (float32)."""
+    return jnp.stack([state.theta, state.theta_dot, state.x, state.x_dot]).astype(_F32)
+
+
+# --- physics -------------------------------------------------------------------------------------
+
+
+def _inertia(theta, p: TWIPParams):
+    """Mass-matrix entries at pitch ``theta``: (M_xx, M_xtheta, M_thetatheta, I_phi, dI_phi)."""
+    c, s = jnp.cos(theta), jnp.sin(theta)
+    jm = p.n**2 * p.J_m  # rotor inertia reflected to the wheel side of the gear
+    m_xx = p.m + 2 * p.m_w + 2 * (p.J_w + jm) / p.R**2
+    m_xt = p.m * p.L * c - 2 * jm / p.R
+    m_tt = p.m * p.L**2 + p.J_theta + 2 * jm
+    i_phi = (
+        2 * p.m_w * p.f**2
+        + 2 * (p.J_w + jm) * p.f**2 / p.R**2
+        + 2 * p.J_wd
+        + p.J_phi * c**2
+        + (p.J_roll + p.m * p.L**2) * s**2
+    )
+    di_phi = 2 * (p.J_roll + p.m * p.L**2 - p.J_phi) * s * c  # d I_phi / d theta
+    return m_xx, m_xt, m_tt, i_phi, di_phi
+
+
+def dynamics(y: jax.Array, u: jax.Array, params: TWIPParams) -> jax.Array:
+    """dy/dt for ``y = [theta, theta_dot, x, x_dot, phi, phi_dot]``, ``u = [M_l, M_r]`` (N m)."""
+    p = params
+    th, thd, _, xd, _, phd = (y[i] for i in range(6))
+    tau_l, tau_r = u[0], u[1]
+    s = jnp.sin(th)
+    m_xx, m_xt, m_tt, i_phi, di_phi = _inertia(th, p)
+
+    # generalised forces: motor torques (reaction on the body) and viscous friction
+    slip = xd / p.R - thd  # wheel angular rate relative to the body (mean of the two wheels)
+    q_x = (tau_l + tau_r) / p.R - (2 / p.R) * (p.f_m * slip + p.f_w * xd / p.R)
+    q_th = -(tau_l + tau_r) + 2 * p.f_m * slip
+    q_ph = (p.f / p.R) * (tau_r - tau_l) - 2 * (p.f_m + p.f_w) * p.f**2 / p.R**2 * phd
+
+    # Euler-Lagrange: M(theta) qdd = rhs (velocity-product and gravity terms moved right)
+    rhs_x = q_x + p.m * p.L * s * thd**2
+    rhs_th = q_th + p.m * p.g * p.L * s + 0.5 * di_phi * phd**2
+    det = m_xx * m_tt - m_xt**2
+    xdd = (m_tt * rhs_x - m_xt * rhs_th) / det
+    thdd = (m_xx * rhs_th - m_xt * rhs_x) / det
+    phdd = (q_ph - di_phi * thd * phd) / i_phi
+    return jnp.stack([thd, thdd, xd, xdd, phd, phdd]).astype(_F32)
+
+
+def energy(y: jax.Array, params: TWIPParams) -> jax.Array:
+    """Total mechanical energy T + V (J); V = m g L cos(theta), so upright rest has E = m g L."""
+    p = params
+    th, thd, xd, phd = y[0], y[1], y[3], y[5]
+    m_xx, m_xt, m_tt, i_phi, _ = _inertia(th, p)
+    kinetic = 0.5 * m_xx * xd**2 + m_xt * xd * thd + 0.5 * m_tt * thd**2 + 0.5 * i_phi * phd**2
+    return (kinetic + p.m * p.g * p.L * jnp.cos(th)).astype(_F32)
+
+
+def integrate(y: jax.Array, u: jax.Array, params: TWIPParams) -> jax.Array:
+    """One sampling step ``params.dt``: classic RK4, ``params.substeps`` sub-steps, u held."""
+    h = params.dt / params.substeps
+
+    def f(z):
+        return dynamics(z, u, params)
+
+    y = jnp.asarray(y, _F32)
+    for _ in range(params.substeps):
+        k1 = f(y)
+        k2 = f(y + 0.5 * h * k1)
+        k3 = f(y + 0.5 * h * k2)
+        k4 = f(y + h * k3)
+        y = y + (h / 6) * (k1 + 2 * k2 + 2 * k3 + k4)
+    return y.astype(_F32)
+
+
+def force_to_torques(force, params: TWIPParams) -> jax.Array:
+    """Driving force F (N) -> equal wheel torques ``[F R / 2, F R / 2]`` (N m)."""
+    tau = jnp.asarray(force, _F32) * params.R / 2
+    return jnp.stack([tau, tau]).astype(_F32)
+
+
+def linear_model(params: TWIPParams):
+    """Hand-derived linearisation about upright rest of the planar part.
+
+    State ``s = [theta, theta_dot, x, x_dot]``, input F (N, equal wheel torques): ``ds/dt = A s +
+    B F`` with A (4, 4) and B (4, 1), float32. Derivation in docs/envs.md.
+    """
+    p = params
+    jm = p.n**2 * p.J_m
+    a = p.m + 2 * p.m_w + 2 * (p.J_w + jm) / p.R**2  # M_xx
+    b = p.m * p.L - 2 * jm / p.R  # M_xtheta at theta = 0
+    c = p.m * p.L**2 + p.J_theta + 2 * jm  # M_thetatheta
+    det = a * c - b**2
+    mgl = p.m * p.g * p.L
+    # linearised right-hand sides, as coefficients of [theta, theta_dot, x, x_dot, F]
+    rx = [0.0, 2 * p.f_m / p.R, 0.0, -2 * (p.f_m + p.f_w) / p.R**2, 1.0]
+    rt = [mgl, -2 * p.f_m, 0.0, 2 * p.f_m / p.R, -p.R]
+    xdd = [(c * kx - b * kt) / det for kx, kt in zip(rx, rt, strict=True)]
+    tdd = [(a * kt - b * kx) / det for kx, kt in zip(rx, rt, strict=True)]
+    zero, one = jnp.zeros(()), jnp.ones(())
+    A = jnp.stack(
+        [
+            jnp.stack([zero, one, zero, zero]),
+            jnp.stack([jnp.asarray(v) for v in tdd[:4]]),
+            jnp.stack([zero, zero, zero, one]),
+            jnp.stack([jnp.asarray(v) for v in xdd[:4]]),
+        ]
+    ).astype(_F32)
+    B = jnp.stack([zero, jnp.asarray(tdd[4]), zero, jnp.asarray(xdd[4])])[:, None].astype(_F32)
+    return A, B
+
+
+# --- environment API -----------------------------------------------------------------------------
+
+
+def reset(key: jax.Array, params: TWIPParams):
+    """Initial state uniform in ``[-w, w]`` per component, ``w`` the ``init_*`` half-widths."""
+    half = jnp.stack(
+        [
+            jnp.asarray(params.init_theta, _F32),
+            jnp.asarray(params.init_theta_dot, _F32),
+            jnp.asarray(params.init_x, _F32),
+            jnp.asarray(params.init_x_dot, _F32),
+            jnp.asarray(params.init_phi, _F32),
+            jnp.asarray(params.init_phi_dot, _F32),
+        ]
+    )
+    y = jax.random.uniform(key, (6,), _F32, minval=-1.0, maxval=1.0) * half
+    state = from_vector(y, 0)
+    return observe(state), state
+
+
+def _advance(state: TWIPState, torques: jax.Array, params: TWIPParams):
+    y0 = to_vector(state)
+    y1 = integrate(y0, torques, params)
+    return transition(y0, y1, state.t, params, from_vector, observe)
+
+
+def step(key: jax.Array, state: TWIPState, action, params: TWIPParams):
+    """Apply driving force ``action`` (N, clipped to +-max_force) for one step ``dt``.
+
+    Returns ``(obs, state, reward, done, info)``. ``key`` is unused (the model is deterministic)
+    and kept for the gymnax-style signature. On a non-finite result the previous physical state is
+    returned (``t`` still advances), with ``done = True`` and ``info['nonfinite'] = True``.
+    """
+    del key
+    force = jnp.clip(jnp.asarray(action, _F32), -params.max_force, params.max_force)
+    return _advance(state, force_to_torques(force, params), params)
+
+
+def step_torques(key: jax.Array, state: TWIPState, torques_lr, params: TWIPParams):
+    """Like ``step`` but with the two motor torques ``[M_l, M_r]`` (N m), each clipped to
+    ``+-max_force * R / 2`` (the per-wheel torque that ``max_force`` implies)."""
+    del key
+    limit = params.max_force * params.R / 2
+    torques = jnp.clip(jnp.asarray(torques_lr, _F32), -limit, limit)
+    return _advance(state, torques, params)

@@ -1,0 +1,258 @@
+"""Every knob of the agent and the protocol, with validation and named presets.
+
+This is the one place that says what a valid value is: :func:`validate` raises
+:class:`ConfigError` naming the field and its allowed range. Configs are frozen (hashable)
+dataclasses, so jit can treat them as static.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field, fields, replace
+from typing import Any
+
+
+class ConfigError(ValueError):
+    """A config value outside its allowed range; the message names the field."""
+
+
+SOLVERS = ("online", "fqi", "lstdq")
+ACTIVATIONS = ("bipolar_sigmoid", "tanh", "sigmoid", "relu")
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    """IM-Q-ELM's knobs. Paper values where the paper gives them (§3.3 step 1, §4.1);
+    every other default is a documented decision (``docs/paper.md``)."""
+
+    # --- eqs. 5, 7 (§3.3 step 1) ---
+    gamma: float = 0.86  # discount factor
+    kappa: float = 0.92  # learning factor
+    # --- eqs. 1, 6: R = xi H + eta r_ex; the paper gives no values ---
+    intrinsic: bool = True  # False: the plain-RL ablation (xi forced to 0)
+    xi: float = 0.1
+    eta: float = 1.0
+    lam: float = 1.0
+    # --- ELMs (§4.1): action Net(4, n_hidden, 1), evaluation Net(5, n_hidden, 2) ---
+    n_hidden: int = 8
+    activation: str = "bipolar_sigmoid"
+    weight_range: float = 1.0  # hidden weights ~ U[-w, w] on scaled inputs
+    bias_range: float = 1.0  # hidden "thresholds" ~ U[-b, b]
+    ridge: float = 1e-3  # 1/C of the ridge pseudo-inverse
+    # inputs are divided by these before the ELMs (theta rad, theta_dot rad/s, x m, x_dot m/s)
+    obs_scale: tuple[float, float, float, float] = (0.2, 1.0, 1.0, 1.0)
+    # --- action set A and the selection probability p(s, a) ---
+    force_levels: tuple[float, ...] = (-1.0, 1.0)  # fractions of the env's max force
+    temperature: float = 0.05  # Boltzmann temperature of p(s, a)
+    temperature_decay: float = 1.0  # multiplied in after each failure
+    min_temperature: float = 1e-3
+    # --- how the evaluation ELM's output weights are solved (the paper does not say) ---
+    solver: str = "fqi"
+    solve_every: int = 50  # steps between closed-form solves (batch solvers)
+    solver_iters: int = 2  # FQI / LSTD-Q sweeps per solve
+    replay_size: int = 4096
+    forgetting: float = 0.999  # online RLS forgetting factor
+    redraw_on_failure: bool = False  # re-draw the hidden layer after a fall (§4.1 reading B)
+
+    @property
+    def n_actions(self) -> int:
+        return len(self.force_levels)
+
+    @property
+    def effective_xi(self) -> float:
+        return self.xi if self.intrinsic else 0.0
+
+
+@dataclass(frozen=True)
+class ProtocolConfig:
+    """§4.1's protocol: trials until 15000 consecutive steps or 200 failures."""
+
+    success_steps: int = 15000
+    max_failures: int = 200
+    # hard cap on a run's steps, so a run that keeps almost succeeding still ends
+    max_steps: int = 3_000_000
+    chunk_steps: int = 5000  # steps per jit call (progress and checkpoint granularity)
+    trace_steps: int = 3000  # first steps of training and of each trial kept for figures
+    # balance time: the time after which |theta| stays inside this band for the rest of
+    # the successful trial (see docs/paper.md)
+    settle_band: float = 0.025
+
+
+@dataclass(frozen=True)
+class Config:
+    env: str = "twip"
+    algo: str = "im-q-elm"
+    agent: AgentConfig = field(default_factory=AgentConfig)
+    protocol: ProtocolConfig = field(default_factory=ProtocolConfig)
+    # overrides of the env's default params, as (name, value) pairs (hashable)
+    env_overrides: tuple[tuple[str, float], ...] = ()
+
+
+# ---------------------------------------------------------------- validation
+
+_UNIT = (0.0, 1.0)
+
+
+def _check_number(name: str, value: Any, lo: float, hi: float, *, lo_open=False, hi_open=False):
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(f"{name} must be a number in {_range(lo, hi, lo_open, hi_open)}, "
+                          f"got {value!r}")
+    if not math.isfinite(value) and not (value == math.inf and hi == math.inf and not hi_open):
+        raise ConfigError(f"{name} must be a finite number in "
+                          f"{_range(lo, hi, lo_open, hi_open)}, got {value!r}")
+    bad = (value < lo or value > hi or (lo_open and value == lo) or (hi_open and value == hi))
+    if bad:
+        raise ConfigError(f"{name} must be in {_range(lo, hi, lo_open, hi_open)}, got {value!r}")
+
+
+def _check_int(name: str, value: Any, lo: int, hi: int):
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ConfigError(f"{name} must be an integer in [{lo}, {hi}], got {value!r}")
+    if not lo <= value <= hi:
+        raise ConfigError(f"{name} must be an integer in [{lo}, {hi}], got {value!r}")
+
+
+def _check_choice(name: str, value: Any, choices):
+    if value not in choices:
+        raise ConfigError(f"{name} must be one of {', '.join(map(str, choices))}; got {value!r}")
+
+
+def _range(lo, hi, lo_open, hi_open) -> str:
+    return f"{'(' if lo_open else '['}{lo}, {hi}{')' if hi_open else ']'}"
+
+
+def validate_agent(a: AgentConfig, prefix: str = "agent.") -> AgentConfig:
+    p = prefix
+    _check_number(p + "gamma", a.gamma, *_UNIT)
+    _check_number(p + "kappa", a.kappa, *_UNIT, lo_open=True)
+    _check_number(p + "xi", a.xi, -10.0, 10.0)
+    _check_number(p + "eta", a.eta, -10.0, 10.0)
+    _check_number(p + "lam", a.lam, 0.0, 1e3, lo_open=True)
+    _check_int(p + "n_hidden", a.n_hidden, 1, 1024)
+    _check_choice(p + "activation", a.activation, ACTIVATIONS)
+    _check_number(p + "weight_range", a.weight_range, 0.0, 1e3, lo_open=True)
+    _check_number(p + "bias_range", a.bias_range, 0.0, 1e3)
+    _check_number(p + "ridge", a.ridge, 0.0, 1e6, lo_open=True)
+    if len(a.obs_scale) != 4:
+        raise ConfigError(f"{p}obs_scale must hold 4 positive numbers, got {a.obs_scale!r}")
+    for i, s in enumerate(a.obs_scale):
+        _check_number(f"{p}obs_scale[{i}]", s, 0.0, 1e6, lo_open=True)
+    if not 1 <= len(a.force_levels) <= 64:
+        raise ConfigError(f"{p}force_levels must hold 1 to 64 numbers, got {a.force_levels!r}")
+    for i, f in enumerate(a.force_levels):
+        _check_number(f"{p}force_levels[{i}]", f, -1.0, 1.0)
+    _check_number(p + "temperature", a.temperature, 0.0, 1e3, lo_open=True)
+    _check_number(p + "temperature_decay", a.temperature_decay, *_UNIT, lo_open=True)
+    _check_number(p + "min_temperature", a.min_temperature, 0.0, 1e3, lo_open=True)
+    _check_choice(p + "solver", a.solver, SOLVERS)
+    _check_int(p + "solve_every", a.solve_every, 1, 1_000_000)
+    _check_int(p + "solver_iters", a.solver_iters, 1, 1000)
+    _check_int(p + "replay_size", a.replay_size, 16, 1 << 20)
+    _check_number(p + "forgetting", a.forgetting, *_UNIT, lo_open=True)
+    return a
+
+
+def validate_protocol(c: ProtocolConfig, prefix: str = "protocol.") -> ProtocolConfig:
+    p = prefix
+    _check_int(p + "success_steps", c.success_steps, 1, 10_000_000)
+    _check_int(p + "max_failures", c.max_failures, 0, 100_000)
+    _check_int(p + "max_steps", c.max_steps, 1, 1_000_000_000)
+    _check_int(p + "chunk_steps", c.chunk_steps, 1, 10_000_000)
+    _check_int(p + "trace_steps", c.trace_steps, 1, 100_000)
+    _check_number(p + "settle_band", c.settle_band, 0.0, 10.0, lo_open=True)
+    return c
+
+
+def validate(cfg: Config) -> Config:
+    from envs import names as env_names  # local: keep config importable without envs
+
+    _check_choice("env", cfg.env, env_names())
+    _check_choice("algo", cfg.algo, ALGOS)
+    validate_agent(cfg.agent)
+    validate_protocol(cfg.protocol)
+    if cfg.agent.solve_every > cfg.protocol.chunk_steps or (
+        cfg.protocol.chunk_steps % cfg.agent.solve_every
+    ):
+        raise ConfigError(
+            "protocol.chunk_steps must be a multiple of agent.solve_every "
+            f"(got {cfg.protocol.chunk_steps} and {cfg.agent.solve_every})"
+        )
+    return cfg
+
+
+# ---------------------------------------------------------------- presets and algorithms
+
+#: the algorithms of this package, and how each sets the agent config
+ALGOS = ("im-q-elm", "q-elm")
+
+
+def for_algo(cfg: Config, algo: str) -> Config:
+    """The same config for another algorithm: ``q-elm`` is IM-Q-ELM with intrinsic
+    motivation switched off (the paper's plain-RL ablation), not a second implementation."""
+    _check_choice("algo", algo, ALGOS)
+    return replace(cfg, algo=algo, agent=replace(cfg.agent, intrinsic=(algo == "im-q-elm")))
+
+
+PRESETS: dict[str, Config] = {
+    # the paper's structure: 8 hidden units, gamma 0.86, kappa 0.92, T = 0.01 s, r of §4.1
+    "paper": Config(),
+}
+
+
+def preset(name: str) -> Config:
+    _check_choice("preset", name, tuple(PRESETS))
+    return PRESETS[name]
+
+
+def with_overrides(cfg: Config, overrides: dict[str, Any]) -> Config:
+    """Applies ``{"agent.xi": 0.2, "protocol.max_failures": 50, ...}`` with type checks;
+    unknown names raise ConfigError listing the known ones."""
+    agent, protocol, top = {}, {}, {}
+    known_agent = {f.name: f for f in fields(AgentConfig)}
+    known_proto = {f.name: f for f in fields(ProtocolConfig)}
+    for key, value in overrides.items():
+        section, _, name = key.rpartition(".")
+        table = {"agent": (known_agent, agent), "protocol": (known_proto, protocol)}.get(section)
+        if table is None:
+            raise ConfigError(f"unknown config field {key!r}: use agent.<name> or protocol.<name>")
+        known, out = table
+        if name not in known:
+            raise ConfigError(f"unknown config field {key!r}; known: "
+                              + ", ".join(f"{section}.{n}" for n in known))
+        out[name] = _coerce(key, value, getattr(getattr(cfg, section), name))
+    return replace(cfg, agent=replace(cfg.agent, **agent),
+                   protocol=replace(cfg.protocol, **protocol), **top)
+
+
+def _coerce(key: str, value: Any, like: Any) -> Any:
+    if not isinstance(value, str):
+        return value
+    try:
+        if isinstance(like, bool):
+            if value.lower() in ("1", "true", "yes", "on"):
+                return True
+            if value.lower() in ("0", "false", "no", "off"):
+                return False
+            raise ValueError
+        if isinstance(like, int):
+            return int(value)
+        if isinstance(like, float):
+            return float(value)
+        if isinstance(like, tuple):
+            return tuple(float(v) for v in value.split(","))
+    except ValueError:
+        raise ConfigError(f"{key} must be a {type(like).__name__}, got {value!r}") from None
+    return value
+
+
+def to_dict(cfg: Config) -> dict:
+    return dataclasses.asdict(cfg)
+
+
+def from_dict(d: dict) -> Config:
+    agent = AgentConfig(**{k: tuple(v) if isinstance(v, list) else v
+                           for k, v in d["agent"].items()})
+    protocol = ProtocolConfig(**d["protocol"])
+    return Config(env=d["env"], algo=d["algo"], agent=agent, protocol=protocol,
+                  env_overrides=tuple(tuple(p) for p in d.get("env_overrides", ())))

@@ -1,0 +1,246 @@
+"""The paper's protocol (§4.1) as one pure function of (key, config), and the one place
+that batches it.
+
+One *run* (the paper's "experiment") is a sequence of trials on one agent: a trial ends
+when the robot falls; after a fall the initial state is re-drawn (and, with
+``agent.redraw_on_failure``, the hidden layers); the run succeeds when a trial lasts
+``success_steps`` (15000) consecutive steps and is abandoned after ``max_failures`` (200)
+falls without success, or at ``max_steps``. Per run it records success, falls before
+success, steps, the balance time of the successful trial and every trial's length.
+
+Batching: :func:`make_runner` vmaps the unbatched :func:`_step` over runs and advances all
+runs in lock step, ``chunk_steps`` per jit call; a finished run is masked (its state stops
+changing). Because every random number of run i comes from ``fold_in(key_i, ...)`` on
+run i's own counters, run i's result does not depend on the batch it is in.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import envs
+from imqelm_jax import agent as agent_lib
+from imqelm_jax.config import Config, validate
+
+#: trace channels recorded over the first ``trace_steps`` of training (Figures 6 to 9)
+TRAIN_TRACE = ("theta", "theta_dot", "x", "x_dot", "force", "v", "td", "r_in", "h")
+#: trace channels recorded over the first ``trace_steps`` of the current trial (Figure 5)
+TRIAL_TRACE = ("theta", "theta_dot", "x", "x_dot", "force")
+
+
+class RunState(NamedTuple):
+    key: chex.PRNGKey
+    env_state: Any
+    obs: chex.Array
+    agent: agent_lib.AgentState
+    t: chex.Array  # steps taken in this run
+    trial_t: chex.Array  # steps in the current trial
+    failures: chex.Array  # falls so far
+    done: chex.Array
+    success: chex.Array
+    last_violation: chex.Array  # trial step after the last |theta| >= settle_band
+    settle_steps: chex.Array  # last_violation of the successful trial
+    nonfinite: chex.Array  # falls caused by a NaN / inf state
+    trial_lengths: chex.Array  # (max_failures + 1,) steps of each trial, -1 if not run
+    train_trace: chex.Array  # (trace_steps, len(TRAIN_TRACE))
+    trial_trace: chex.Array  # (trace_steps, len(TRIAL_TRACE)) of the latest trial
+
+
+def env_params(cfg: Config):
+    env = envs.make(cfg.env)
+    params = env.default_params()
+    if cfg.env_overrides:
+        params = params.replace(**dict(cfg.env_overrides))
+    return env, params
+
+
+def _reset_key(key, failures):
+    return jax.random.fold_in(jax.random.fold_in(key, 1), failures)
+
+
+def init_run(key: chex.PRNGKey, cfg: Config, params=None) -> RunState:
+    """Run state before the first step: agent drawn from ``key``, first initial state."""
+    env, default = env_params(cfg)
+    params = default if params is None else params
+    p = cfg.protocol
+    obs, env_state = env.reset(_reset_key(key, 0), params)
+    return RunState(
+        key=key,
+        env_state=env_state,
+        obs=obs,
+        agent=agent_lib.init(jax.random.fold_in(key, 0), cfg.agent),
+        t=jnp.zeros((), jnp.int32),
+        trial_t=jnp.zeros((), jnp.int32),
+        failures=jnp.zeros((), jnp.int32),
+        done=jnp.zeros((), bool),
+        success=jnp.zeros((), bool),
+        last_violation=jnp.zeros((), jnp.int32),
+        settle_steps=jnp.full((), -1, jnp.int32),
+        nonfinite=jnp.zeros((), jnp.int32),
+        trial_lengths=jnp.full((p.max_failures + 1,), -1, jnp.int32),
+        train_trace=jnp.zeros((p.trace_steps, len(TRAIN_TRACE)), jnp.float32),
+        trial_trace=jnp.zeros((p.trace_steps, len(TRIAL_TRACE)), jnp.float32),
+    )
+
+
+def _step(rs: RunState, u: chex.Array, cfg: Config, params) -> RunState:
+    """One agent-environment step of one run (§3.3 steps 2 to 7), masked when done."""
+    env = envs.make(cfg.env)
+    a_cfg, p = cfg.agent, cfg.protocol
+    active = ~rs.done
+    obs = rs.obs
+    idx, level = agent_lib.act(rs.agent, obs, u, a_cfg)
+    force = level * params.max_force
+    next_obs, next_env_state, r_ex, fell, info = env.step(rs.key, rs.env_state, force, params)
+    agent, si = agent_lib.observe(rs.agent, obs, idx, r_ex, next_obs, fell, active, a_cfg)
+
+    trial_t = rs.trial_t + 1
+    violated = jnp.abs(next_obs[0]) >= p.settle_band
+    last_violation = jnp.where(violated, trial_t, rs.last_violation)
+    succeeded = (~fell) & (trial_t >= p.success_steps)
+    failures = rs.failures + fell.astype(jnp.int32)
+    t = rs.t + 1
+    abandoned = (failures > p.max_failures) | ((t >= p.max_steps) & ~succeeded)
+    done = succeeded | abandoned
+
+    # trial bookkeeping: the length of every trial that ends (by a fall or by success)
+    ended = fell | succeeded
+    slot = jnp.minimum(rs.failures, p.max_failures)
+    trial_lengths = rs.trial_lengths.at[slot].set(
+        jnp.where(active & ended, trial_t, rs.trial_lengths[slot]))
+
+    # traces for the figures: training's first steps, and the current trial's first steps
+    row = jnp.stack([obs[0], obs[1], obs[2], obs[3], force, si.v, si.td, si.r_in, si.h])
+    ti = jnp.minimum(rs.t, p.trace_steps - 1)
+    train_trace = rs.train_trace.at[ti].set(
+        jnp.where(active & (rs.t < p.trace_steps), row, rs.train_trace[ti]))
+    tj = jnp.minimum(rs.trial_t, p.trace_steps - 1)
+    trial_trace = rs.trial_trace.at[tj].set(
+        jnp.where(active & (rs.trial_t < p.trace_steps), row[:5], rs.trial_trace[tj]))
+
+    # after a fall: a new initial state, and whatever the agent does on failure
+    agent = agent_lib.on_failure(agent, active & fell, a_cfg)
+    r_obs, r_state = env.reset(_reset_key(rs.key, failures), params)
+    pick = lambda a, b: jax.tree.map(lambda x, y: jnp.where(fell, x, y), a, b)  # noqa: E731
+    next_env_state = pick(r_state, next_env_state)
+    next_obs = jnp.where(fell, r_obs, next_obs)
+
+    new = RunState(
+        key=rs.key,
+        env_state=next_env_state,
+        obs=next_obs,
+        agent=agent,
+        t=t,
+        trial_t=jnp.where(fell, 0, trial_t),
+        failures=failures,
+        done=done,
+        success=succeeded,
+        last_violation=jnp.where(fell, 0, last_violation),
+        settle_steps=jnp.where(succeeded, last_violation, rs.settle_steps),
+        nonfinite=rs.nonfinite + (fell & info["nonfinite"]).astype(jnp.int32),
+        trial_lengths=trial_lengths,
+        train_trace=train_trace,
+        trial_trace=trial_trace,
+    )
+    small = lambda a, b: jnp.where(active, a, b)  # noqa: E731
+    return new._replace(
+        env_state=jax.tree.map(small, new.env_state, rs.env_state),
+        obs=small(new.obs, rs.obs),
+        t=small(new.t, rs.t),
+        trial_t=small(new.trial_t, rs.trial_t),
+        failures=small(new.failures, rs.failures),
+        done=small(new.done, rs.done),
+        success=small(new.success, rs.success),
+        last_violation=small(new.last_violation, rs.last_violation),
+        settle_steps=small(new.settle_steps, rs.settle_steps),
+        nonfinite=small(new.nonfinite, rs.nonfinite),
+    )
+
+
+def _chunk(rs: RunState, chunk_index: chex.Array, cfg: Config, params) -> RunState:
+    """Advances one run by ``chunk_steps`` steps: blocks of ``solve_every`` steps, each
+    followed by the closed-form solve. Random numbers are drawn once per chunk, as a block,
+    from ``fold_in(key, 2, chunk_index)``: one counter-based draw instead of one per step."""
+    p, a_cfg = cfg.protocol, cfg.agent
+    n_solves = p.chunk_steps // a_cfg.solve_every
+    ck = jax.random.fold_in(jax.random.fold_in(rs.key, 2), chunk_index)
+    uniforms = jax.random.uniform(jax.random.fold_in(ck, 0), (n_solves, a_cfg.solve_every))
+    solve_keys = jax.random.split(jax.random.fold_in(ck, 1), n_solves)
+
+    def block(rs, xs):
+        us, sk = xs
+
+        def one(rs, u):
+            return _step(rs, u, cfg, params), None
+
+        rs, _ = jax.lax.scan(one, rs, us)
+        ag = agent_lib.solve(rs.agent, sk, ~rs.done, a_cfg)
+        return rs._replace(agent=ag), None
+
+    rs, _ = jax.lax.scan(block, rs, (uniforms, solve_keys))
+    return rs
+
+
+class Runner(NamedTuple):
+    init: Any  # keys (B,) -> batched RunState
+    chunk: Any  # (batched RunState, chunk_index) -> batched RunState
+    cfg: Config
+
+
+def make_runner(cfg: Config, params=None) -> Runner:
+    """The batched, jit-compiled protocol: ``init(keys)`` and ``chunk(state, i)``.
+
+    ``params`` may be one env params (shared) or a batch of them (one per run, leading
+    axis = runs) when ``batched_params`` is used via :func:`make_runner_batched_params`."""
+    validate(cfg)
+    _, default = env_params(cfg)
+    params = default if params is None else params
+    init = jax.jit(jax.vmap(lambda k: init_run(k, cfg, params)))
+    chunk = jax.jit(jax.vmap(lambda rs, i: _chunk(rs, i, cfg, params), in_axes=(0, None)),
+                    donate_argnums=0)
+    return Runner(init=init, chunk=chunk, cfg=cfg)
+
+
+def run_batch(
+    runner: Runner,
+    keys: chex.PRNGKey,
+    state: RunState | None = None,
+    start_chunk: int = 0,
+    on_chunk=None,
+) -> RunState:
+    """Advances all runs until every one is done. ``on_chunk(state, next_chunk)`` is called
+    after each chunk (progress bars, checkpoints); resuming passes its ``state`` and
+    ``start_chunk`` back in."""
+    state = runner.init(keys) if state is None else state
+    i = start_chunk
+    p = runner.cfg.protocol
+    max_chunks = -(-p.max_steps // p.chunk_steps)
+    while i < max_chunks and not bool(jnp.all(state.done)):
+        state = runner.chunk(state, jnp.asarray(i, jnp.int32))
+        i += 1
+        if on_chunk is not None:
+            on_chunk(state, i)
+    return state
+
+
+def summarize_runs(state: RunState, cfg: Config, dt: float) -> dict[str, np.ndarray]:
+    """Per-run results as NumPy arrays (host side)."""
+    s = jax.device_get(state)
+    success = np.asarray(s.success)
+    failures = np.asarray(s.failures)
+    settle = np.asarray(s.settle_steps)
+    return {
+        "success": success,
+        "failures": failures,
+        "failures_before_success": np.where(success, failures, -1),
+        "steps": np.asarray(s.t),
+        "balance_time_s": np.where(success & (settle >= 0), settle * dt, np.nan),
+        "nonfinite_failures": np.asarray(s.nonfinite),
+        "trial_lengths": np.asarray(s.trial_lengths),
+        "done": np.asarray(s.done),
+    }
