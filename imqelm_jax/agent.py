@@ -34,13 +34,34 @@ OBS_SIZE = 4
 
 
 class Replay(NamedTuple):
+    """Transitions with their hidden features cached: the hidden layers are fixed, so a
+    solve needs only matrix products over these (features are recomputed only after a
+    redraw). Written a block of ``solve_every`` transitions at a time."""
+
     obs: chex.Array  # (N, 4) raw observations
+    next_obs: chex.Array  # (N, 4)
     action: chex.Array  # (N,) int32 index into force_levels
     r_ex: chex.Array  # (N,) external reward (§4.1)
-    next_obs: chex.Array  # (N, 4)
     terminal: chex.Array  # (N,) bool: the transition ended in a fall
-    count: chex.Array  # () int32 valid entries
-    ptr: chex.Array  # () int32 next slot
+    valid: chex.Array  # (N,) float 0/1: slot holds a transition of a live run
+    h_s: chex.Array  # (N, A, k) evaluation features at (s, a) for every a
+    h_next: chex.Array  # (N, A, k) evaluation features at (s', a) for every a
+    h_actor: chex.Array  # (N, k) action-ELM features at s
+    ptr: chex.Array  # () int32 next slot (a multiple of the block size)
+
+
+class Transition(NamedTuple):
+    """One step's record, as :func:`observe` returns it and :func:`store` writes it."""
+
+    obs: chex.Array
+    next_obs: chex.Array
+    action: chex.Array
+    r_ex: chex.Array
+    terminal: chex.Array
+    valid: chex.Array
+    h_s: chex.Array
+    h_next: chex.Array
+    h_actor: chex.Array
 
 
 class AgentState(NamedTuple):
@@ -66,22 +87,26 @@ class StepInfo(NamedTuple):
 def init(key: chex.PRNGKey, cfg: AgentConfig) -> AgentState:
     kq, ka = jax.random.split(key)
     k = cfg.n_hidden + 1
-    n = cfg.replay_size
+    n, na = cfg.replay_size, cfg.n_actions
+    f32 = jnp.float32
     return AgentState(
         q=elm.init(kq, OBS_SIZE + 1, cfg.n_hidden, 2, cfg.weight_range, cfg.bias_range),
         actor=elm.init(ka, OBS_SIZE, cfg.n_hidden, 1, cfg.weight_range, cfg.bias_range),
         q_rls=elm.rls_init(k, 1, cfg.ridge),
         actor_rls=elm.rls_init(k, 1, cfg.ridge),
         replay=Replay(
-            obs=jnp.zeros((n, OBS_SIZE), jnp.float32),
+            obs=jnp.zeros((n, OBS_SIZE), f32),
+            next_obs=jnp.zeros((n, OBS_SIZE), f32),
             action=jnp.zeros((n,), jnp.int32),
-            r_ex=jnp.zeros((n,), jnp.float32),
-            next_obs=jnp.zeros((n, OBS_SIZE), jnp.float32),
+            r_ex=jnp.zeros((n,), f32),
             terminal=jnp.zeros((n,), bool),
-            count=jnp.zeros((), jnp.int32),
+            valid=jnp.zeros((n,), f32),
+            h_s=jnp.zeros((n, na, k), f32),
+            h_next=jnp.zeros((n, na, k), f32),
+            h_actor=jnp.zeros((n, k), f32),
             ptr=jnp.zeros((), jnp.int32),
         ),
-        temperature=jnp.asarray(cfg.temperature, jnp.float32),
+        temperature=jnp.asarray(cfg.temperature, f32),
         pending_redraw=jnp.zeros((), bool),
     )
 
@@ -104,10 +129,14 @@ def q_features(q: elm.ELM, obs: chex.Array, level: chex.Array, cfg: AgentConfig)
     return elm.features(q, x, cfg.activation)
 
 
+def q_features_all(q: elm.ELM, obs: chex.Array, cfg: AgentConfig) -> chex.Array:
+    """Evaluation features at (s, a) for every a in A, shape ``(n_actions, k)``."""
+    return jax.vmap(lambda lv: q_features(q, obs, lv, cfg))(_levels(cfg))
+
+
 def q_values(q: elm.ELM, obs: chex.Array, cfg: AgentConfig) -> chex.Array:
     """Step 2: Q(s, a) for every a in A, shape ``(n_actions,)``."""
-    h = jax.vmap(lambda lv: q_features(q, obs, lv, cfg))(_levels(cfg))  # (A, k)
-    return jnp.sum(h * q.beta[None, :, 0], axis=1)
+    return jnp.sum(q_features_all(q, obs, cfg) * q.beta[None, :, 0], axis=1)
 
 
 def greedy_level(q: elm.ELM, obs: chex.Array, cfg: AgentConfig) -> chex.Array:
@@ -156,60 +185,71 @@ def observe(
     terminal: chex.Array,
     active: chex.Array,
     cfg: AgentConfig,
-) -> tuple[AgentState, StepInfo]:
-    """Steps 4 to 6 for one transition: H (eq. 1), R (eq. 6), the eq. 7 target; stores the
-    transition and, for the online solver, takes one RLS step. ``active = False`` leaves
-    the state unchanged (a finished run in a batch)."""
+) -> tuple[AgentState, StepInfo, Transition]:
+    """Steps 4 to 6 for one transition: V(t), H (eq. 1), R (eq. 6), the TD error (eq. 4);
+    for the online solver one RLS step toward the eq. 7 target. Returns the transition
+    record for :func:`store`. ``active = False`` leaves the state unchanged."""
     levels = _levels(cfg)
-    q_s = q_values(state.q, obs, cfg)
-    q_next = q_values(state.q, next_obs, cfg)
+    h_s = q_features_all(state.q, obs, cfg)
+    h_next = q_features_all(state.q, next_obs, cfg)
+    beta_q = state.q.beta[None, :, 0]
+    q_s = jnp.sum(h_s * beta_q, axis=1)
+    q_next = jnp.sum(h_next * beta_q, axis=1)
     v_prev = jnp.max(q_s)  # V(t-1): evaluation of s_t
-    v_next = jnp.where(terminal, 0.0, jnp.max(q_next))  # V(t): evaluation of s_{t+1}
+    # V(t): evaluation of s_{t+1}; a fall's is the fallen robot's (motivation.fallen_value)
+    v_next = jnp.where(terminal, motivation.fallen_value(cfg.gamma), jnp.max(q_next))
     h, big_r = _reward(v_next, r_ex, cfg)
     a_hat = levels[jnp.argmax(q_s)]
+    h_actor = elm.features(state.actor, _scale(obs, cfg), cfg.activation)
+    u_actor = jnp.clip(jnp.sum(h_actor * state.actor.beta[:, 0]), -1.0, 1.0)
     info = StepInfo(
         v=v_next,
         h=h,
         big_r=big_r,
         td=motivation.td_error(r_ex, v_next, v_prev, cfg.gamma),
-        r_in=motivation.internal_error(actor_level(state.actor, obs, cfg), a_hat),
+        r_in=motivation.internal_error(u_actor, a_hat),
     )
-
-    rep = state.replay
-    n = cfg.replay_size
-    ptr = rep.ptr
-
-    def put(buf, value):
-        return buf.at[ptr].set(jnp.where(active, value, buf[ptr]))
-
-    replay = Replay(
-        obs=put(rep.obs, obs),
-        action=put(rep.action, action),
-        r_ex=put(rep.r_ex, r_ex),
-        next_obs=put(rep.next_obs, next_obs),
-        terminal=put(rep.terminal, terminal),
-        count=jnp.where(active, jnp.minimum(rep.count + 1, n), rep.count),
-        ptr=jnp.where(active, (ptr + 1) % n, ptr),
-    )
-    state = state._replace(replay=replay)
+    record = Transition(obs=obs, next_obs=next_obs, action=action, r_ex=r_ex,
+                        terminal=terminal, valid=active.astype(jnp.float32), h_s=h_s,
+                        h_next=h_next, h_actor=h_actor)
 
     if cfg.solver == "online":
         y = motivation.q_target(q_s[action], big_r, jnp.max(q_next), terminal, cfg.gamma,
                                 cfg.kappa)
-        h_sa = q_features(state.q, obs, levels[action], cfg)
-        q_rls = elm.rls_update_one(state.q_rls, h_sa, y[None], cfg.forgetting)
-        h_s = elm.features(state.actor, _scale(obs, cfg), cfg.activation)
-        a_rls = elm.rls_update_one(state.actor_rls, h_s, a_hat[None], cfg.forgetting)
-        q_beta = state.q.beta.at[:, 0].set(q_rls.beta[:, 0])
+        q_rls = elm.rls_update_one(state.q_rls, h_s[action], y[None], cfg.forgetting)
+        a_rls = elm.rls_update_one(state.actor_rls, h_actor, a_hat[None], cfg.forgetting)
         new = state._replace(
-            q=state.q._replace(beta=q_beta),
+            q=state.q._replace(beta=state.q.beta.at[:, 0].set(q_rls.beta[:, 0])),
             actor=state.actor._replace(beta=a_rls.beta),
             q_rls=q_rls,
             actor_rls=a_rls,
         )
         ok = jnp.all(jnp.isfinite(q_rls.beta)) & jnp.all(jnp.isfinite(a_rls.beta))
         state = _select_learned(active & ok, new, state)
-    return state, info
+    return state, info, record
+
+
+def store(state: AgentState, block: Transition, cfg: AgentConfig) -> AgentState:
+    """Writes a block of transitions (leading axis = steps) into the ring buffer at once.
+
+    The buffer size is a multiple of the block size (``validate`` checks), so a block never
+    wraps; one contiguous write per block instead of a scatter per step."""
+    rep = state.replay
+    m = block.obs.shape[0]
+    at = rep.ptr
+
+    def put(buf, val):
+        return jax.lax.dynamic_update_slice_in_dim(buf, val.astype(buf.dtype), at, axis=0)
+
+    replay = Replay(
+        obs=put(rep.obs, block.obs), next_obs=put(rep.next_obs, block.next_obs),
+        action=put(rep.action, block.action), r_ex=put(rep.r_ex, block.r_ex),
+        terminal=put(rep.terminal, block.terminal), valid=put(rep.valid, block.valid),
+        h_s=put(rep.h_s, block.h_s), h_next=put(rep.h_next, block.h_next),
+        h_actor=put(rep.h_actor, block.h_actor),
+        ptr=(at + m) % cfg.replay_size,
+    )
+    return state._replace(replay=replay)
 
 
 def _select_learned(pred: chex.Array, new: AgentState, old: AgentState) -> AgentState:
@@ -234,52 +274,71 @@ def on_failure(state: AgentState, active: chex.Array, cfg: AgentConfig) -> Agent
     )
 
 
-def _batch_targets(q: elm.ELM, actor: elm.ELM, rep: Replay, cfg: AgentConfig):
-    """Features at (s_i, a_i) and the eq. 7 targets over the replay buffer."""
-    levels = _levels(cfg)
-    h_sa = jax.vmap(lambda o, a: q_features(q, o, levels[a], cfg))(rep.obs, rep.action)
-    q_sa = jnp.sum(h_sa * q.beta[None, :, 0], axis=1)
-    q_next = jax.vmap(lambda o: q_values(q, o, cfg))(rep.next_obs)  # (N, A)
-    v_next = jnp.where(rep.terminal, 0.0, jnp.max(q_next, axis=1))
-    _, big_r = _reward(v_next, rep.r_ex, cfg)
-    return h_sa, q_sa, q_next, big_r
+def _refresh_features(q: elm.ELM, actor: elm.ELM, rep: Replay, cfg: AgentConfig) -> Replay:
+    """Recomputes the cached features after the hidden layers were re-drawn."""
+    return rep._replace(
+        h_s=jax.vmap(lambda o: q_features_all(q, o, cfg))(rep.obs),
+        h_next=jax.vmap(lambda o: q_features_all(q, o, cfg))(rep.next_obs),
+        h_actor=jax.vmap(lambda o: elm.features(actor, _scale(o, cfg), cfg.activation))(rep.obs),
+    )
 
 
 def solve(state: AgentState, key: chex.PRNGKey, active: chex.Array, cfg: AgentConfig):
-    """The closed-form solve of the evaluation and action ELMs over the replay buffer
-    (the batch solvers); a no-op for the online solver except for a pending redraw."""
+    """The closed-form solve of both ELMs over the replay buffer (batch solvers); for the
+    online solver only a pending redraw is carried out.
+
+    ``fqi``: ``solver_iters`` sweeps of eq. 7 (each target
+    ``Q + kappa (R + gamma max Q' - Q)`` over the buffer, then a ridge solve, eq. of
+    :func:`elm.solve`). ``lstdq``: the LSTD-Q fixed point of eq. 5 for the greedy policy,
+    ``beta* = (sum h (h - gamma h'_greedy)^T + ridge I)^-1 sum h R``, approached with step
+    kappa. Then the second output F and the action ELM are ridge-fitted to the greedy force
+    of eq. 8 at the buffer's states."""
     q, actor = state.q, state.actor
     rep = state.replay
-    # a fall asked for a new random hidden layer (the "weights and thresholds re-drawn"
-    # reading of §4.1): the replay keeps what was learned, the solve below refits it
-    kq, ka = jax.random.split(key)
-    redraw = state.pending_redraw & active
-    q_new = elm.redraw_hidden(kq, q, cfg.weight_range, cfg.bias_range)
-    a_new = elm.redraw_hidden(ka, actor, cfg.weight_range, cfg.bias_range)
-    q = jax.tree.map(lambda a, b: jnp.where(redraw, a, b), q_new, q)
-    actor = jax.tree.map(lambda a, b: jnp.where(redraw, a, b), a_new, actor)
-
+    if cfg.redraw_on_failure:
+        # a fall asked for a new random hidden layer (the "weights and thresholds re-drawn"
+        # reading of §4.1): the replay keeps what was learned, the solve below refits it
+        kq, ka = jax.random.split(key)
+        redraw = state.pending_redraw & active
+        q_new = elm.redraw_hidden(kq, q, cfg.weight_range, cfg.bias_range)
+        a_new = elm.redraw_hidden(ka, actor, cfg.weight_range, cfg.bias_range)
+        q = jax.tree.map(lambda a, b: jnp.where(redraw, a, b), q_new, q)
+        actor = jax.tree.map(lambda a, b: jnp.where(redraw, a, b), a_new, actor)
+        fresh = _refresh_features(q, actor, rep, cfg)
+        rep = jax.tree.map(lambda a, b: jnp.where(redraw, a, b), fresh, rep)
+        if cfg.solver == "online":
+            k = cfg.n_hidden + 1
+            q_rls = jax.tree.map(lambda a, b: jnp.where(redraw, a, b),
+                                 elm.rls_init(k, 1, cfg.ridge), state.q_rls)
+            a_rls = jax.tree.map(lambda a, b: jnp.where(redraw, a, b),
+                                 elm.rls_init(k, 1, cfg.ridge), state.actor_rls)
+            state = state._replace(q_rls=q_rls, actor_rls=a_rls)
     if cfg.solver == "online":
-        return state._replace(q=q, actor=actor, pending_redraw=jnp.zeros((), bool))
+        new = state._replace(q=q, actor=actor, replay=rep, pending_redraw=jnp.zeros((), bool))
+        return _select_learned(active, new, state)._replace(replay=rep)
 
-    mask = (jnp.arange(cfg.replay_size) < rep.count).astype(jnp.float32)
     levels = _levels(cfg)
+    w = rep.valid
+    n_idx = jnp.arange(cfg.replay_size)
+    h_sa = rep.h_s[n_idx, rep.action]  # (N, k)
+    not_term = 1.0 - rep.terminal.astype(jnp.float32)
+    fall = cfg.gamma * motivation.fallen_value(cfg.gamma) * rep.terminal
 
     def sweep(beta0, _):
-        qq = q._replace(beta=q.beta.at[:, 0].set(beta0))
-        h_sa, q_sa, q_next, big_r = _batch_targets(qq, actor, rep, cfg)
+        q_sa = h_sa @ beta0
+        q_next = jnp.einsum("nak,k->na", rep.h_next, beta0)
+        v_next = jnp.where(rep.terminal, motivation.fallen_value(cfg.gamma),
+                           jnp.max(q_next, axis=1))
+        _, big_r = _reward(v_next, rep.r_ex, cfg)
         if cfg.solver == "fqi":
             y = motivation.q_target(q_sa, big_r, jnp.max(q_next, axis=1), rep.terminal,
                                     cfg.gamma, cfg.kappa)
-            beta = elm.solve(h_sa, y[:, None], cfg.ridge, mask)[:, 0]
-        else:  # lstdq: A beta = b with A = sum h (h - gamma h')^T, b = sum h R
-            greedy = jnp.argmax(q_next, axis=1)
-            h_next = jax.vmap(lambda o, a: q_features(qq, o, levels[a], cfg))(
-                rep.next_obs, greedy)
-            h_next = h_next * (1.0 - rep.terminal.astype(jnp.float32))[:, None]
-            hw = h_sa * mask[:, None]
-            a_mat = hw.T @ (h_sa - cfg.gamma * h_next) + cfg.ridge * jnp.eye(h_sa.shape[1])
-            beta_star = jnp.linalg.solve(a_mat, hw.T @ big_r)
+            beta = elm.solve(h_sa, y[:, None], cfg.ridge, w)[:, 0]
+        else:  # lstdq
+            h_greedy = rep.h_next[n_idx, jnp.argmax(q_next, axis=1)] * not_term[:, None]
+            hw = h_sa * w[:, None]
+            a_mat = hw.T @ (h_sa - cfg.gamma * h_greedy) + cfg.ridge * jnp.eye(h_sa.shape[1])
+            beta_star = jnp.linalg.solve(a_mat, hw.T @ (big_r + fall))
             beta = beta0 + cfg.kappa * (beta_star - beta0)
         return beta, None
 
@@ -287,18 +346,14 @@ def solve(state: AgentState, key: chex.PRNGKey, active: chex.Array, cfg: AgentCo
     beta, _ = jax.lax.scan(sweep, beta0, None, length=cfg.solver_iters)
     ok = jnp.all(jnp.isfinite(beta))
     beta = jnp.where(ok, beta, beta0)
-    q = q._replace(beta=q.beta.at[:, 0].set(beta))
 
     # second output F and the action ELM: regressions on the greedy force of eq. 8
-    q_s = jax.vmap(lambda o: q_values(q, o, cfg))(rep.obs)
-    a_hat = levels[jnp.argmax(q_s, axis=1)]
-    h_sa = jax.vmap(lambda o, a: q_features(q, o, levels[a], cfg))(rep.obs, rep.action)
-    f_beta = elm.solve(h_sa, (a_hat - levels[rep.action])[:, None], cfg.ridge, mask)[:, 0]
-    h_s = jax.vmap(lambda o: elm.features(actor, _scale(o, cfg), cfg.activation))(rep.obs)
-    a_beta = elm.solve(h_s, a_hat[:, None], cfg.ridge, mask)
+    a_hat = levels[jnp.argmax(jnp.einsum("nak,k->na", rep.h_s, beta), axis=1)]
+    f_beta = elm.solve(h_sa, (a_hat - levels[rep.action])[:, None], cfg.ridge, w)[:, 0]
+    a_beta = elm.solve(rep.h_actor, a_hat[:, None], cfg.ridge, w)
     f_ok = jnp.all(jnp.isfinite(f_beta)) & jnp.all(jnp.isfinite(a_beta))
-    q = q._replace(beta=q.beta.at[:, 1].set(jnp.where(f_ok, f_beta, q.beta[:, 1])))
+    q = q._replace(beta=jnp.stack([beta, jnp.where(f_ok, f_beta, q.beta[:, 1])], axis=1))
     actor = actor._replace(beta=jnp.where(f_ok, a_beta, actor.beta))
 
     new = state._replace(q=q, actor=actor, pending_redraw=jnp.zeros((), bool))
-    return _select_learned(active, new, state)
+    return _select_learned(active, new, state)._replace(replay=rep)

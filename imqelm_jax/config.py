@@ -49,7 +49,7 @@ class AgentConfig:
     min_temperature: float = 1e-3
     # --- how the evaluation ELM's output weights are solved (the paper does not say) ---
     solver: str = "fqi"
-    solve_every: int = 50  # steps between closed-form solves (batch solvers)
+    solve_every: int = 64  # steps between closed-form solves (batch solvers)
     solver_iters: int = 2  # FQI / LSTD-Q sweeps per solve
     replay_size: int = 4096
     forgetting: float = 0.999  # online RLS forgetting factor
@@ -72,7 +72,7 @@ class ProtocolConfig:
     max_failures: int = 200
     # hard cap on a run's steps, so a run that keeps almost succeeding still ends
     max_steps: int = 3_000_000
-    chunk_steps: int = 5000  # steps per jit call (progress and checkpoint granularity)
+    chunk_steps: int = 4096  # steps per jit call (progress and checkpoint granularity)
     trace_steps: int = 3000  # first steps of training and of each trial kept for figures
     # balance time: the time after which |theta| stays inside this band for the rest of
     # the successful trial (see docs/paper.md)
@@ -177,6 +177,11 @@ def validate(cfg: Config) -> Config:
         raise ConfigError(
             "protocol.chunk_steps must be a multiple of agent.solve_every "
             f"(got {cfg.protocol.chunk_steps} and {cfg.agent.solve_every})"
+        )
+    if cfg.agent.replay_size % cfg.agent.solve_every:
+        raise ConfigError(
+            "agent.replay_size must be a multiple of agent.solve_every "
+            f"(got {cfg.agent.replay_size} and {cfg.agent.solve_every})"
         )
     return cfg
 

@@ -47,6 +47,16 @@ def reward(h: chex.Numeric, r_ex: chex.Numeric, xi: float, eta: float) -> chex.A
     return xi * h + eta * r_ex
 
 
+def fallen_value(gamma: float) -> float:
+    """Eq. 2 for a fallen robot: it lies outside the reward band for ever, so every future
+    r is -1 and ``V = -1 / (1 - gamma)``, the lowest evaluation there is.
+
+    Why not 0, the usual terminal value: with r <= 0 a zero-valued fall would be the best
+    thing to do whenever the body is outside the band (falling would end the -1s), and a
+    learner that is right about its values would learn to fall."""
+    return -1.0 / (1.0 - gamma) if gamma < 1.0 else -1e6
+
+
 def q_target(
     q_sa: chex.Numeric,
     big_r: chex.Numeric,
@@ -57,9 +67,10 @@ def q_target(
 ) -> chex.Array:
     """Eqs. 5 and 7: ``Q(s,a) + kappa [R + gamma max_a' Q(s',a') - Q(s,a)]``.
 
-    ``terminal`` (a fall) cuts the bootstrap: a fallen robot has no future to evaluate.
-    The value returned is the new regression target for the evaluation ELM at (s, a)."""
-    bootstrap = jnp.where(terminal, 0.0, gamma * max_q_next)
+    After a fall (``terminal``) the bootstrap is the fallen robot's evaluation
+    (:func:`fallen_value`) instead of the net's. The value returned is the new regression
+    target for the evaluation ELM at (s, a)."""
+    bootstrap = gamma * jnp.where(terminal, fallen_value(gamma), max_q_next)
     return q_sa + kappa * (big_r + bootstrap - q_sa)
 
 

@@ -88,8 +88,9 @@ def init_run(key: chex.PRNGKey, cfg: Config, params=None) -> RunState:
     )
 
 
-def _step(rs: RunState, u: chex.Array, cfg: Config, params) -> RunState:
-    """One agent-environment step of one run (§3.3 steps 2 to 7), masked when done."""
+def _step(rs: RunState, u: chex.Array, cfg: Config, params):
+    """One agent-environment step of one run (§3.3 steps 2 to 7), masked when done.
+    Returns the new run state and the transition record for the replay buffer."""
     env = envs.make(cfg.env)
     a_cfg, p = cfg.agent, cfg.protocol
     active = ~rs.done
@@ -97,7 +98,7 @@ def _step(rs: RunState, u: chex.Array, cfg: Config, params) -> RunState:
     idx, level = agent_lib.act(rs.agent, obs, u, a_cfg)
     force = level * params.max_force
     next_obs, next_env_state, r_ex, fell, info = env.step(rs.key, rs.env_state, force, params)
-    agent, si = agent_lib.observe(rs.agent, obs, idx, r_ex, next_obs, fell, active, a_cfg)
+    agent, si, record = agent_lib.observe(rs.agent, obs, idx, r_ex, next_obs, fell, active, a_cfg)
 
     trial_t = rs.trial_t + 1
     violated = jnp.abs(next_obs[0]) >= p.settle_band
@@ -148,7 +149,7 @@ def _step(rs: RunState, u: chex.Array, cfg: Config, params) -> RunState:
         trial_trace=trial_trace,
     )
     small = lambda a, b: jnp.where(active, a, b)  # noqa: E731
-    return new._replace(
+    return record, new._replace(
         env_state=jax.tree.map(small, new.env_state, rs.env_state),
         obs=small(new.obs, rs.obs),
         t=small(new.t, rs.t),
@@ -176,10 +177,12 @@ def _chunk(rs: RunState, chunk_index: chex.Array, cfg: Config, params) -> RunSta
         us, sk = xs
 
         def one(rs, u):
-            return _step(rs, u, cfg, params), None
+            record, rs = _step(rs, u, cfg, params)
+            return rs, record
 
-        rs, _ = jax.lax.scan(one, rs, us)
-        ag = agent_lib.solve(rs.agent, sk, ~rs.done, a_cfg)
+        rs, records = jax.lax.scan(one, rs, us)
+        ag = agent_lib.store(rs.agent, records, a_cfg)
+        ag = agent_lib.solve(ag, sk, ~rs.done, a_cfg)
         return rs._replace(agent=ag), None
 
     rs, _ = jax.lax.scan(block, rs, (uniforms, solve_keys))
