@@ -38,7 +38,9 @@ class UsageError(Exception):
 
 
 def parse_args(argv):
-    from imqelm_jax.config import ALGOS, PRESETS
+    from imqelm_jax.config import PRESETS, algo_names
+
+    ALGOS = algo_names()
 
     ap = argparse.ArgumentParser(prog="python -m benchmarks.sweep", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -92,13 +94,12 @@ def build_configs(args):
         except ValueError:
             raise UsageError(f"--env-set {k.strip()} must be a number, got {v!r}") from None
     base = replace(base, env_overrides=tuple(env_over))
-    algos = list(C.ALGOS) if args.algos == "all" else [a.strip() for a in args.algos.split(",")]
+    algos = (list(C.algo_names()) if args.algos == "all"
+             else [a.strip() for a in args.algos.split(",")])
     if not algos or any(not a for a in algos):
         raise UsageError("--algos must name at least one algorithm")
     cfgs = {}
     for a in algos:
-        if a not in C.ALGOS:
-            raise C.ConfigError(f"algo must be one of {', '.join(C.ALGOS)}; got {a!r}")
         cfgs[a] = C.validate(C.for_algo(base, a))
     _check_env_overrides(base)
     return n, cfgs

@@ -166,10 +166,14 @@ def validate_protocol(c: ProtocolConfig, prefix: str = "protocol.") -> ProtocolC
 
 def validate(cfg: Config) -> Config:
     from envs import names as env_names  # local: keep config importable without envs
+    from imqelm_jax import algorithms
 
     _check_choice("env", cfg.env, env_names())
-    _check_choice("algo", cfg.algo, ALGOS)
-    validate_agent(cfg.agent)
+    alg = algorithms.get(cfg.algo)
+    if not isinstance(cfg.agent, alg.config_cls):
+        raise ConfigError(f"agent config for {cfg.algo} must be {alg.config_cls.__name__}, "
+                          f"got {type(cfg.agent).__name__}")
+    alg.validate(cfg.agent)
     validate_protocol(cfg.protocol)
     if cfg.agent.solve_every > cfg.protocol.chunk_steps or (
         cfg.protocol.chunk_steps % cfg.agent.solve_every
@@ -178,7 +182,7 @@ def validate(cfg: Config) -> Config:
             "protocol.chunk_steps must be a multiple of agent.solve_every "
             f"(got {cfg.protocol.chunk_steps} and {cfg.agent.solve_every})"
         )
-    if cfg.agent.replay_size % cfg.agent.solve_every:
+    if getattr(cfg.agent, "replay_size", 0) % cfg.agent.solve_every:
         raise ConfigError(
             "agent.replay_size must be a multiple of agent.solve_every "
             f"(got {cfg.agent.replay_size} and {cfg.agent.solve_every})"
@@ -188,15 +192,20 @@ def validate(cfg: Config) -> Config:
 
 # ---------------------------------------------------------------- presets and algorithms
 
-#: the algorithms of this package, and how each sets the agent config
-ALGOS = ("im-q-elm", "q-elm")
+def algo_names() -> tuple[str, ...]:
+    from imqelm_jax import algorithms
+
+    return algorithms.names()
 
 
 def for_algo(cfg: Config, algo: str) -> Config:
     """The same config for another algorithm: ``q-elm`` is IM-Q-ELM with intrinsic
-    motivation switched off (the paper's plain-RL ablation), not a second implementation."""
-    _check_choice("algo", algo, ALGOS)
-    return replace(cfg, algo=algo, agent=replace(cfg.agent, intrinsic=(algo == "im-q-elm")))
+    motivation switched off (the paper's plain-RL ablation), not a second implementation;
+    a baseline gets its own default config."""
+    from imqelm_jax import algorithms
+
+    alg = algorithms.get(algo)
+    return replace(cfg, algo=algo, agent=alg.adapt(cfg.agent))
 
 
 PRESETS: dict[str, Config] = {
@@ -214,7 +223,7 @@ def with_overrides(cfg: Config, overrides: dict[str, Any]) -> Config:
     """Applies ``{"agent.xi": 0.2, "protocol.max_failures": 50, ...}`` with type checks;
     unknown names raise ConfigError listing the known ones."""
     agent, protocol, top = {}, {}, {}
-    known_agent = {f.name: f for f in fields(AgentConfig)}
+    known_agent = {f.name: f for f in fields(type(cfg.agent))}
     known_proto = {f.name: f for f in fields(ProtocolConfig)}
     for key, value in overrides.items():
         section, _, name = key.rpartition(".")
@@ -256,8 +265,10 @@ def to_dict(cfg: Config) -> dict:
 
 
 def from_dict(d: dict) -> Config:
-    agent = AgentConfig(**{k: tuple(v) if isinstance(v, list) else v
-                           for k, v in d["agent"].items()})
+    from imqelm_jax import algorithms
+
+    cls = algorithms.get(d["algo"]).config_cls
+    agent = cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d["agent"].items()})
     protocol = ProtocolConfig(**d["protocol"])
     return Config(env=d["env"], algo=d["algo"], agent=agent, protocol=protocol,
                   env_overrides=tuple(tuple(p) for p in d.get("env_overrides", ())))

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
-from imqelm_jax import agent as agent_lib
+from imqelm_jax import algorithms
 from imqelm_jax.config import Config, validate
 
 #: trace channels recorded over the first ``trace_steps`` of training (Figures 6 to 9)
@@ -37,7 +37,7 @@ class RunState(NamedTuple):
     key: chex.PRNGKey
     env_state: Any
     obs: chex.Array
-    agent: agent_lib.AgentState
+    agent: Any  # the algorithm's state
     t: chex.Array  # steps taken in this run
     trial_t: chex.Array  # steps in the current trial
     failures: chex.Array  # falls so far
@@ -73,7 +73,7 @@ def init_run(key: chex.PRNGKey, cfg: Config, params=None) -> RunState:
         key=key,
         env_state=env_state,
         obs=obs,
-        agent=agent_lib.init(jax.random.fold_in(key, 0), cfg.agent),
+        agent=algorithms.get(cfg.algo).module.init(jax.random.fold_in(key, 0), cfg.agent),
         t=jnp.zeros((), jnp.int32),
         trial_t=jnp.zeros((), jnp.int32),
         failures=jnp.zeros((), jnp.int32),
@@ -93,6 +93,7 @@ def _step(rs: RunState, u: chex.Array, cfg: Config, params):
     Returns the new run state and the transition record for the replay buffer."""
     env = envs.make(cfg.env)
     a_cfg, p = cfg.agent, cfg.protocol
+    agent_lib = algorithms.get(cfg.algo).module
     active = ~rs.done
     obs = rs.obs
     idx, level = agent_lib.act(rs.agent, obs, u, a_cfg)
@@ -168,6 +169,7 @@ def _chunk(rs: RunState, chunk_index: chex.Array, cfg: Config, params) -> RunSta
     followed by the closed-form solve. Random numbers are drawn once per chunk, as a block,
     from ``fold_in(key, 2, chunk_index)``: one counter-based draw instead of one per step."""
     p, a_cfg = cfg.protocol, cfg.agent
+    agent_lib = algorithms.get(cfg.algo).module
     n_solves = p.chunk_steps // a_cfg.solve_every
     ck = jax.random.fold_in(jax.random.fold_in(rs.key, 2), chunk_index)
     uniforms = jax.random.uniform(jax.random.fold_in(ck, 0), (n_solves, a_cfg.solve_every))
