@@ -92,7 +92,7 @@ def init(key: chex.PRNGKey, cfg: AgentConfig) -> AgentState:
     return AgentState(
         q=elm.init(kq, OBS_SIZE + 1, cfg.n_hidden, 2, cfg.weight_range, cfg.bias_range),
         actor=elm.init(ka, OBS_SIZE, cfg.n_hidden, 1, cfg.weight_range, cfg.bias_range),
-        q_rls=elm.rls_init(k, 1, cfg.ridge),
+        q_rls=elm.rls_init(_n_qparams(cfg), 1, cfg.ridge),
         actor_rls=elm.rls_init(k, 1, cfg.ridge),
         replay=Replay(
             obs=jnp.zeros((n, OBS_SIZE), f32),
@@ -129,6 +129,42 @@ def q_features(q: elm.ELM, obs: chex.Array, level: chex.Array, cfg: AgentConfig)
     return elm.features(q, x, cfg.activation)
 
 
+def _n_qparams(cfg: AgentConfig) -> int:
+    k = cfg.n_hidden + 1
+    return 2 * k if cfg.q_head == "value_force" else k
+
+
+def phi(h: chex.Array, level: chex.Array, cfg: AgentConfig) -> chex.Array:
+    """The regressors of Q at features ``h`` (..., k) for force ``level`` (...).
+
+    ``value_force``: ``Q(s, a) = V + a F`` with the evaluation ELM's two outputs V (column
+    0) and F (column 1), so the regressors are ``[h, a h]``: F is the sensitivity of the
+    evaluation to the driving force, and its sign the greedy direction of eq. 8.
+    ``single``: ``Q(s, a) = V`` (column 0 alone) at input (s, a)."""
+    if cfg.q_head == "value_force":
+        return jnp.concatenate([h, level[..., None] * h], axis=-1)
+    return h
+
+
+def q_vector(beta: chex.Array, cfg: AgentConfig) -> chex.Array:
+    """The output weights that define Q, flattened to match :func:`phi`."""
+    if cfg.q_head == "value_force":
+        return jnp.concatenate([beta[:, 0], beta[:, 1]])
+    return beta[:, 0]
+
+
+def with_q_vector(beta: chex.Array, vec: chex.Array, cfg: AgentConfig) -> chex.Array:
+    k = beta.shape[0]
+    if cfg.q_head == "value_force":
+        return jnp.stack([vec[:k], vec[k:]], axis=1)
+    return beta.at[:, 0].set(vec)
+
+
+def q_from_features(h_all: chex.Array, beta: chex.Array, cfg: AgentConfig) -> chex.Array:
+    """Q(s, a) for every a from the cached features ``h_all`` (..., A, k)."""
+    return phi(h_all, _levels(cfg), cfg) @ q_vector(beta, cfg)
+
+
 def q_features_all(q: elm.ELM, obs: chex.Array, cfg: AgentConfig) -> chex.Array:
     """Evaluation features at (s, a) for every a in A, shape ``(n_actions, k)``."""
     return jax.vmap(lambda lv: q_features(q, obs, lv, cfg))(_levels(cfg))
@@ -136,7 +172,7 @@ def q_features_all(q: elm.ELM, obs: chex.Array, cfg: AgentConfig) -> chex.Array:
 
 def q_values(q: elm.ELM, obs: chex.Array, cfg: AgentConfig) -> chex.Array:
     """Step 2: Q(s, a) for every a in A, shape ``(n_actions,)``."""
-    return jnp.sum(q_features_all(q, obs, cfg) * q.beta[None, :, 0], axis=1)
+    return q_from_features(q_features_all(q, obs, cfg), q.beta, cfg)
 
 
 def greedy_level(q: elm.ELM, obs: chex.Array, cfg: AgentConfig) -> chex.Array:
@@ -192,9 +228,8 @@ def observe(
     levels = _levels(cfg)
     h_s = q_features_all(state.q, obs, cfg)
     h_next = q_features_all(state.q, next_obs, cfg)
-    beta_q = state.q.beta[None, :, 0]
-    q_s = jnp.sum(h_s * beta_q, axis=1)
-    q_next = jnp.sum(h_next * beta_q, axis=1)
+    q_s = q_from_features(h_s, state.q.beta, cfg)
+    q_next = q_from_features(h_next, state.q.beta, cfg)
     v_prev = jnp.max(q_s)  # V(t-1): evaluation of s_t
     # V(t): evaluation of s_{t+1}; a fall's is the fallen robot's (motivation.fallen_value)
     v_next = jnp.where(terminal, motivation.fallen_value(cfg.gamma), jnp.max(q_next))
@@ -216,10 +251,11 @@ def observe(
     if cfg.solver == "online":
         y = motivation.q_target(q_s[action], big_r, jnp.max(q_next), terminal, cfg.gamma,
                                 cfg.kappa)
-        q_rls = elm.rls_update_one(state.q_rls, h_s[action], y[None], cfg.forgetting)
+        x_sa = phi(h_s[action], levels[action], cfg)
+        q_rls = elm.rls_update_one(state.q_rls, x_sa, y[None], cfg.forgetting)
         a_rls = elm.rls_update_one(state.actor_rls, h_actor, a_hat[None], cfg.forgetting)
         new = state._replace(
-            q=state.q._replace(beta=state.q.beta.at[:, 0].set(q_rls.beta[:, 0])),
+            q=state.q._replace(beta=with_q_vector(state.q.beta, q_rls.beta[:, 0], cfg)),
             actor=state.actor._replace(beta=a_rls.beta),
             q_rls=q_rls,
             actor_rls=a_rls,
@@ -237,9 +273,13 @@ def store(state: AgentState, block: Transition, cfg: AgentConfig) -> AgentState:
     rep = state.replay
     m = block.obs.shape[0]
     at = rep.ptr
+    keep = block.valid > 0  # steps of a finished run leave their slots as they were
 
     def put(buf, val):
-        return jax.lax.dynamic_update_slice_in_dim(buf, val.astype(buf.dtype), at, axis=0)
+        old = jax.lax.dynamic_slice_in_dim(buf, at, m, axis=0)
+        mask = keep.reshape((m,) + (1,) * (buf.ndim - 1))
+        return jax.lax.dynamic_update_slice_in_dim(
+            buf, jnp.where(mask, val.astype(buf.dtype), old), at, axis=0)
 
     replay = Replay(
         obs=put(rep.obs, block.obs), next_obs=put(rep.next_obs, block.next_obs),
@@ -247,7 +287,7 @@ def store(state: AgentState, block: Transition, cfg: AgentConfig) -> AgentState:
         terminal=put(rep.terminal, block.terminal), valid=put(rep.valid, block.valid),
         h_s=put(rep.h_s, block.h_s), h_next=put(rep.h_next, block.h_next),
         h_actor=put(rep.h_actor, block.h_actor),
-        ptr=(at + m) % cfg.replay_size,
+        ptr=jnp.where(jnp.any(keep), (at + m) % cfg.replay_size, at),
     )
     return state._replace(replay=replay)
 
@@ -309,7 +349,7 @@ def solve(state: AgentState, key: chex.PRNGKey, active: chex.Array, cfg: AgentCo
         if cfg.solver == "online":
             k = cfg.n_hidden + 1
             q_rls = jax.tree.map(lambda a, b: jnp.where(redraw, a, b),
-                                 elm.rls_init(k, 1, cfg.ridge), state.q_rls)
+                                 elm.rls_init(_n_qparams(cfg), 1, cfg.ridge), state.q_rls)
             a_rls = jax.tree.map(lambda a, b: jnp.where(redraw, a, b),
                                  elm.rls_init(k, 1, cfg.ridge), state.actor_rls)
             state = state._replace(q_rls=q_rls, actor_rls=a_rls)
@@ -320,40 +360,46 @@ def solve(state: AgentState, key: chex.PRNGKey, active: chex.Array, cfg: AgentCo
     levels = _levels(cfg)
     w = rep.valid
     n_idx = jnp.arange(cfg.replay_size)
-    h_sa = rep.h_s[n_idx, rep.action]  # (N, k)
+    x_sa = phi(rep.h_s[n_idx, rep.action], levels[rep.action], cfg)  # (N, p)
+    x_next = phi(rep.h_next, levels, cfg)  # (N, A, p)
     not_term = 1.0 - rep.terminal.astype(jnp.float32)
     fall = cfg.gamma * motivation.fallen_value(cfg.gamma) * rep.terminal
+    eye = jnp.eye(x_sa.shape[1], dtype=x_sa.dtype)
+    xw = x_sa * w[:, None]
+    gram = xw.T @ x_sa + cfg.ridge * eye  # fixed features: one Gram for every sweep
 
-    def sweep(beta0, _):
-        q_sa = h_sa @ beta0
-        q_next = jnp.einsum("nak,k->na", rep.h_next, beta0)
+    def sweep(vec0, _):
+        q_sa = x_sa @ vec0
+        q_next = x_next @ vec0  # (N, A)
         v_next = jnp.where(rep.terminal, motivation.fallen_value(cfg.gamma),
                            jnp.max(q_next, axis=1))
         _, big_r = _reward(v_next, rep.r_ex, cfg)
         if cfg.solver == "fqi":
             y = motivation.q_target(q_sa, big_r, jnp.max(q_next, axis=1), rep.terminal,
                                     cfg.gamma, cfg.kappa)
-            beta = elm.solve(h_sa, y[:, None], cfg.ridge, w)[:, 0]
+            vec = jnp.linalg.solve(gram, xw.T @ y)
         else:  # lstdq
-            h_greedy = rep.h_next[n_idx, jnp.argmax(q_next, axis=1)] * not_term[:, None]
-            hw = h_sa * w[:, None]
-            a_mat = hw.T @ (h_sa - cfg.gamma * h_greedy) + cfg.ridge * jnp.eye(h_sa.shape[1])
-            beta_star = jnp.linalg.solve(a_mat, hw.T @ (big_r + fall))
-            beta = beta0 + cfg.kappa * (beta_star - beta0)
-        return beta, None
+            x_greedy = x_next[n_idx, jnp.argmax(q_next, axis=1)] * not_term[:, None]
+            a_mat = gram - cfg.gamma * (xw.T @ x_greedy)
+            vec_star = jnp.linalg.solve(a_mat, xw.T @ (big_r + fall))
+            vec = vec0 + cfg.kappa * (vec_star - vec0)
+        return vec, None
 
-    beta0 = q.beta[:, 0]
-    beta, _ = jax.lax.scan(sweep, beta0, None, length=cfg.solver_iters)
-    ok = jnp.all(jnp.isfinite(beta))
-    beta = jnp.where(ok, beta, beta0)
+    vec0 = q_vector(q.beta, cfg)
+    vec, _ = jax.lax.scan(sweep, vec0, None, length=cfg.solver_iters)
+    vec = jnp.where(jnp.all(jnp.isfinite(vec)), vec, vec0)
+    beta = with_q_vector(q.beta, vec, cfg)
 
-    # second output F and the action ELM: regressions on the greedy force of eq. 8
-    a_hat = levels[jnp.argmax(jnp.einsum("nak,k->na", rep.h_s, beta), axis=1)]
-    f_beta = elm.solve(h_sa, (a_hat - levels[rep.action])[:, None], cfg.ridge, w)[:, 0]
+    # the greedy force of eq. 8 at the buffer's states, which the action ELM learns (and,
+    # for the single head, the second output F as the force change toward it)
+    a_hat = levels[jnp.argmax(phi(rep.h_s, levels, cfg) @ vec, axis=1)]
     a_beta = elm.solve(rep.h_actor, a_hat[:, None], cfg.ridge, w)
-    f_ok = jnp.all(jnp.isfinite(f_beta)) & jnp.all(jnp.isfinite(a_beta))
-    q = q._replace(beta=jnp.stack([beta, jnp.where(f_ok, f_beta, q.beta[:, 1])], axis=1))
-    actor = actor._replace(beta=jnp.where(f_ok, a_beta, actor.beta))
+    if cfg.q_head == "single":
+        h_sa = rep.h_s[n_idx, rep.action]
+        f_beta = elm.solve(h_sa, (a_hat - levels[rep.action])[:, None], cfg.ridge, w)[:, 0]
+        beta = beta.at[:, 1].set(jnp.where(jnp.all(jnp.isfinite(f_beta)), f_beta, beta[:, 1]))
+    q = q._replace(beta=beta)
+    actor = actor._replace(beta=jnp.where(jnp.all(jnp.isfinite(a_beta)), a_beta, actor.beta))
 
     new = state._replace(q=q, actor=actor, pending_redraw=jnp.zeros((), bool))
     return _select_learned(active, new, state)._replace(replay=rep)

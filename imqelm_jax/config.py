@@ -18,6 +18,7 @@ class ConfigError(ValueError):
 
 
 SOLVERS = ("online", "fqi", "lstdq")
+Q_HEADS = ("value_force", "single")
 ACTIVATIONS = ("bipolar_sigmoid", "tanh", "sigmoid", "relu")
 
 
@@ -37,6 +38,9 @@ class AgentConfig:
     # --- ELMs (§4.1): action Net(4, n_hidden, 1), evaluation Net(5, n_hidden, 2) ---
     n_hidden: int = 8
     activation: str = "bipolar_sigmoid"
+    # how the two outputs [V, F] of the evaluation ELM make Q: "value_force" Q = V + a F,
+    # "single" Q = V at input (s, a) with F fitted as a force correction (docs/paper.md)
+    q_head: str = "value_force"
     weight_range: float = 1.0  # hidden weights ~ U[-w, w] on scaled inputs
     bias_range: float = 1.0  # hidden "thresholds" ~ U[-b, b]
     ridge: float = 1e-3  # 1/C of the ridge pseudo-inverse
@@ -146,6 +150,7 @@ def validate_agent(a: AgentConfig, prefix: str = "agent.") -> AgentConfig:
     _check_number(p + "temperature_decay", a.temperature_decay, *_UNIT, lo_open=True)
     _check_number(p + "min_temperature", a.min_temperature, 0.0, 1e3, lo_open=True)
     _check_choice(p + "solver", a.solver, SOLVERS)
+    _check_choice(p + "q_head", a.q_head, Q_HEADS)
     _check_int(p + "solve_every", a.solve_every, 1, 1_000_000)
     _check_int(p + "solver_iters", a.solver_iters, 1, 1000)
     _check_int(p + "replay_size", a.replay_size, 16, 1 << 20)

@@ -1,0 +1,295 @@
+"""Direct HDP / action-dependent HDP (Si & Wang 2001, IEEE TNN 12(2):264-276) as an
+algorithm of the protocol: pure, unbatched functions with the signatures of
+:mod:`imqelm_jax.agent`.
+
+* Action net 4-6-1: ``u = s(W2 . s(W1^T x))``, ``x = obs / obs_scale`` with
+  ``obs_scale = [12 deg, 120 deg/s, 2.4 m, 1.5 m/s]`` in our order
+  ``[theta, theta_dot, x, x_dot]``; ``s(z) = (1 - e^-z) / (1 + e^-z)`` (bipolar sigmoid) on
+  the hidden and output units. The applied force is bang-bang: level ``+1`` where ``u >= 0``
+  else ``-1`` (optionally flipped with probability ``explore``).
+* Critic net 5-6-1: ``J = V2 . s(V1^T [x, u])`` (bipolar sigmoid hidden units, linear
+  output), with the action net's continuous output ``u`` as the fifth input.
+* Weight init: every weight uniform in ``[-init_range, init_range]`` (1.0, as in the
+  authors' released MATLAB code); no bias terms (the released code has none).
+* Online learning, each step, at the state reached ``x(t)``:
+  critic error ``e_c = alpha J(t) - [J(t-1) - r(t)]`` (alpha the discount, 0.95), gradient
+  descent on ``e_c^2 / 2`` through ``J(t)``, up to ``n_critic`` extra cycles (50) while
+  ``e_c^2 / 2 > critic_tol`` (0.05); then each critic weight matrix is divided by its largest
+  magnitude when that exceeds ``critic_weight_clip`` (1.5). Action error
+  ``e_a = J(t) - U_c`` with ``U_c = 0``, gradient descent on ``e_a^2 / 2`` through the critic,
+  up to ``n_action`` extra cycles (100) while ``e_a^2 / 2 > action_tol`` (0.005).
+  Reward ``r`` is 0 each step and -1 at a failure (the protocol's ``terminal``; the band
+  reward ``r_ex`` is not used).
+* Learning rates (both nets): ``lr_initial`` (0.3) at the start of every trial, lowered by
+  ``lr_decrement`` (0.05) every ``lr_every`` (5) steps of the trial down to ``lr_final``
+  (0.005), as in the released code. The gradient steps are ``optax.sgd`` at that rate.
+* At a new trial ``J(t-1)`` is the critic's value of the new initial state (with the action
+  net's output there). With ``reinit_when_stuck`` both nets are re-drawn after a failure when
+  the last ``stuck_history`` (6) trials' lengths differ pairwise in sequence by at most
+  ``stuck_diff`` (5) steps (the released code's restart rule). It is off by default: on
+  cart-pole (64 seeds, 200 failures) it changed nothing measurable (59 against 60 runs
+  succeeded), and with it a run can succeed by random restarts alone (2 of 8 runs with the
+  learning rates set to 0), which would blur what "failures before success" measures.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import chex
+import jax
+import jax.numpy as jnp
+import optax
+
+from imqelm_jax.agent import StepInfo
+from imqelm_jax.config import ConfigError, _check_int, _check_number
+
+OBS_SIZE = 4
+
+
+@dataclass(frozen=True)
+class ADHDPConfig:
+    """Si & Wang (2001) and their released MATLAB code (REFERENCES.md, "Direct HDP")."""
+
+    n_hidden: int = 6
+    gamma: float = 0.95  # the discount (alpha in Si & Wang)
+    lr_initial: float = 0.3  # both nets, at the start of each trial
+    lr_final: float = 0.005
+    lr_decrement: float = 0.05
+    lr_every: int = 5  # trial steps between decrements
+    n_critic: int = 50  # internal critic cycles per step (at most n_critic + 1 updates)
+    n_action: int = 100  # internal action cycles per step
+    critic_tol: float = 0.05  # stop the critic cycles when e_c^2 / 2 <= critic_tol
+    action_tol: float = 0.005  # stop the action cycles when e_a^2 / 2 <= action_tol
+    critic_weight_clip: float = 1.5  # rescale a critic layer whose max |w| exceeds this; 0: off
+    init_range: float = 1.0  # weights ~ U[-init_range, init_range]
+    obs_scale: tuple[float, float, float, float] = (
+        math.radians(12.0), math.radians(120.0), 2.4, 1.5)
+    explore: float = 0.0  # probability of flipping the bang-bang action (0 in Si & Wang)
+    reinit_when_stuck: bool = False  # the released code's restart rule (see the module doc)
+    stuck_history: int = 6
+    stuck_diff: int = 5
+    solve_every: int = 64  # the protocol's block length (ADHDP learns every step)
+
+
+def validate(cfg: ADHDPConfig, prefix: str = "agent.") -> ADHDPConfig:
+    p = prefix
+    _check_int(p + "n_hidden", cfg.n_hidden, 1, 1024)
+    _check_number(p + "gamma", cfg.gamma, 0.0, 1.0, lo_open=True)
+    _check_number(p + "lr_initial", cfg.lr_initial, 0.0, 100.0)
+    _check_number(p + "lr_final", cfg.lr_final, 0.0, 100.0)
+    _check_number(p + "lr_decrement", cfg.lr_decrement, 0.0, 100.0)
+    _check_int(p + "lr_every", cfg.lr_every, 1, 1_000_000)
+    _check_int(p + "n_critic", cfg.n_critic, 0, 10_000)
+    _check_int(p + "n_action", cfg.n_action, 0, 10_000)
+    _check_number(p + "critic_tol", cfg.critic_tol, 0.0, 1e6)
+    _check_number(p + "action_tol", cfg.action_tol, 0.0, 1e6)
+    _check_number(p + "critic_weight_clip", cfg.critic_weight_clip, 0.0, 1e6)
+    _check_number(p + "init_range", cfg.init_range, 0.0, 1e3, lo_open=True)
+    if len(cfg.obs_scale) != OBS_SIZE:
+        raise ConfigError(f"{p}obs_scale must hold 4 positive numbers, got {cfg.obs_scale!r}")
+    for i, s in enumerate(cfg.obs_scale):
+        _check_number(f"{p}obs_scale[{i}]", s, 0.0, 1e6, lo_open=True)
+    _check_number(p + "explore", cfg.explore, 0.0, 1.0)
+    if not isinstance(cfg.reinit_when_stuck, bool):
+        raise ConfigError(f"{p}reinit_when_stuck must be true or false, "
+                          f"got {cfg.reinit_when_stuck!r}")
+    _check_int(p + "stuck_history", cfg.stuck_history, 2, 1000)
+    _check_int(p + "stuck_diff", cfg.stuck_diff, 0, 1_000_000)
+    _check_int(p + "solve_every", cfg.solve_every, 1, 1_000_000)
+    return cfg
+
+
+class Net(NamedTuple):
+    w1: chex.Array  # (n_in, n_hidden)
+    w2: chex.Array  # (n_hidden,)
+
+
+class Record(NamedTuple):
+    """One step's diagnostics (what :func:`observe` returns for :func:`store`)."""
+
+    e_c: chex.Array  # critic error before the update
+    critic_cycles: chex.Array  # int32 critic updates made this step
+    action_cycles: chex.Array  # int32 action updates made this step
+
+
+class ADHDPState(NamedTuple):
+    actor: Net  # 4-6-1
+    critic: Net  # 5-6-1
+    j_prev: chex.Array  # J(t-1)
+    new_trial: chex.Array  # bool: J(t-1) is to be taken at the next obs (a trial's start)
+    trial_t: chex.Array  # int32 steps of the current trial
+    lengths: chex.Array  # (stuck_history,) int32 lengths of the latest trials, oldest first
+    key: chex.PRNGKey  # for the re-draw when stuck
+
+
+def bipolar(z):
+    """(1 - e^-z) / (1 + e^-z) = tanh(z / 2)."""
+    return jnp.tanh(0.5 * z)
+
+
+def _draw(key, cfg: ADHDPConfig) -> tuple[Net, Net]:
+    ks = jax.random.split(key, 4)
+    h, r = cfg.n_hidden, cfg.init_range
+    u = lambda k, shape: jax.random.uniform(k, shape, jnp.float32, -r, r)  # noqa: E731
+    return (Net(u(ks[0], (OBS_SIZE, h)), u(ks[1], (h,))),
+            Net(u(ks[2], (OBS_SIZE + 1, h)), u(ks[3], (h,))))
+
+
+def init(key: chex.PRNGKey, cfg: ADHDPConfig) -> ADHDPState:
+    kd, kr = jax.random.split(key)
+    actor, critic = _draw(kd, cfg)
+    return ADHDPState(
+        actor=actor, critic=critic, j_prev=jnp.zeros((), jnp.float32),
+        new_trial=jnp.ones((), bool), trial_t=jnp.zeros((), jnp.int32),
+        lengths=jnp.zeros((cfg.stuck_history,), jnp.int32), key=kr)
+
+
+def scale(obs, cfg: ADHDPConfig):
+    return obs / jnp.asarray(cfg.obs_scale, jnp.float32)
+
+
+def action_value(actor: Net, x) -> chex.Array:
+    """The action net's output u in (-1, 1) at scaled input ``x``."""
+    return bipolar(bipolar(x @ actor.w1) @ actor.w2)
+
+
+def critic_value(critic: Net, x, u) -> chex.Array:
+    """J(x, u)."""
+    return bipolar(jnp.concatenate([x, u[None]]) @ critic.w1) @ critic.w2
+
+
+def _level(u):
+    return jnp.where(u >= 0.0, 1.0, -1.0).astype(jnp.float32)
+
+
+def act(state: ADHDPState, obs, u, cfg: ADHDPConfig):
+    """Bang-bang from the sign of the action net (index 1: +1, index 0: -1), flipped when
+    ``u < explore``."""
+    level = _level(action_value(state.actor, scale(obs, cfg)))
+    level = jnp.where(u < cfg.explore, -level, level)
+    return (level > 0).astype(jnp.int32), level
+
+
+def act_greedy(state: ADHDPState, obs, cfg: ADHDPConfig):
+    return _level(action_value(state.actor, scale(obs, cfg)))
+
+
+def learning_rate(trial_step, cfg: ADHDPConfig):
+    """The released code's schedule over the steps of a trial (1-based)."""
+    lr = cfg.lr_initial - cfg.lr_decrement * (trial_step // cfg.lr_every).astype(jnp.float32)
+    return jnp.maximum(lr, cfg.lr_final)
+
+
+def _sgd(params, grads, lr):
+    tx = optax.sgd(lr)
+    updates, _ = tx.update(grads, tx.init(params), params)
+    return optax.apply_updates(params, updates)
+
+
+def _descend(value_and_grad, params, lr, tol, max_extra):
+    """Gradient steps while the loss exceeds ``tol``, at most ``max_extra + 1`` of them (the
+    released code's ``while (E > T & cyc <= N)``). Returns the params and the step count.
+    (A masked, unrolled scan instead of the while loop was measured slower on CPU.)"""
+
+    def cond(carry):
+        _, loss, _, k = carry
+        return (loss > tol) & (k <= max_extra)
+
+    def body(carry):
+        params, _, grads, k = carry
+        params = _sgd(params, grads, lr)
+        loss, grads = value_and_grad(params)
+        return params, loss, grads, k + 1
+
+    loss, grads = value_and_grad(params)
+    carry = (params, loss, grads, jnp.zeros((), jnp.int32))
+    params, _, _, k = jax.lax.while_loop(cond, body, carry)
+    return params, k
+
+
+def _limit(w, bound):
+    if bound <= 0:
+        return w
+    m = jnp.max(jnp.abs(w))
+    return jnp.where(m > bound, w / m, w)
+
+
+def observe(state: ADHDPState, obs, action, r_ex, next_obs, terminal, active,
+            cfg: ADHDPConfig):
+    """One step of Si & Wang's online learning for ``obs -> next_obs``; ``action`` and
+    ``r_ex`` are not used (the critic sees the action net's continuous output)."""
+    del action, r_ex
+    f32 = jnp.float32
+    x0 = scale(obs, cfg)
+    j_start = critic_value(state.critic, x0, action_value(state.actor, x0))
+    j_prev = jnp.where(state.new_trial, j_start, state.j_prev)
+    n = state.trial_t + 1
+    lr = learning_rate(n, cfg)
+    r = jnp.where(terminal, -1.0, 0.0).astype(f32)
+    x = scale(next_obs, cfg)
+
+    # critic cycles at x(t): e_c = gamma J(t) - (J(t-1) - r(t)), through J(t), u fixed
+    u = action_value(state.actor, x)
+    target = j_prev - r
+
+    def e_c(critic):
+        return cfg.gamma * critic_value(critic, x, u) - target
+
+    c_grad = jax.value_and_grad(lambda c: 0.5 * e_c(c) ** 2)  # noqa: E731
+    e0 = e_c(state.critic)
+    critic, c_cycles = _descend(c_grad, state.critic, lr, cfg.critic_tol, cfg.n_critic)
+    critic = Net(_limit(critic.w1, cfg.critic_weight_clip),
+                 _limit(critic.w2, cfg.critic_weight_clip))
+
+    # action cycles at x(t): e_a = J(x, u(x)) - U_c with U_c = 0, through the critic
+    a_grad = jax.value_and_grad(
+        lambda a: 0.5 * critic_value(critic, x, action_value(a, x)) ** 2)
+    actor, a_cycles = _descend(a_grad, state.actor, lr, cfg.action_tol, cfg.n_action)
+    j_new = critic_value(critic, x, action_value(actor, x))
+
+    finite = (jnp.all(jnp.isfinite(critic.w1)) & jnp.all(jnp.isfinite(critic.w2))
+              & jnp.all(jnp.isfinite(actor.w1)) & jnp.all(jnp.isfinite(actor.w2)))
+    new = state._replace(
+        actor=jax.tree.map(lambda a, b: jnp.where(finite, a, b), actor, state.actor),
+        critic=jax.tree.map(lambda a, b: jnp.where(finite, a, b), critic, state.critic),
+        j_prev=jnp.where(terminal, j_prev, j_new).astype(f32),
+        new_trial=terminal,
+        trial_t=n,
+    )
+    new = jax.tree.map(lambda a, b: jnp.where(active, a, b), new, state)
+    zero = jnp.zeros((), f32)
+    info = StepInfo(v=critic_value(state.critic, x, u).astype(f32), h=zero,
+                    big_r=zero, td=e0.astype(f32), r_in=zero)
+    return new, info, Record(e_c=e0.astype(f32), critic_cycles=c_cycles,
+                             action_cycles=a_cycles)
+
+
+def store(state: ADHDPState, block, cfg: ADHDPConfig) -> ADHDPState:
+    """Nothing to store: ADHDP learns online."""
+    del block, cfg
+    return state
+
+
+def solve(state: ADHDPState, key, active, cfg: ADHDPConfig) -> ADHDPState:
+    del key, active, cfg
+    return state
+
+
+def on_failure(state: ADHDPState, active, cfg: ADHDPConfig) -> ADHDPState:
+    """Ends the trial: the next observe starts a new one (J(t-1) re-taken, learning rates
+    back to ``lr_initial``); with ``reinit_when_stuck``, re-draws both nets when the latest
+    trials all lasted about as long."""
+    lengths = jnp.concatenate([state.lengths[1:], state.trial_t[None]])
+    new = state._replace(new_trial=jnp.ones((), bool), trial_t=jnp.zeros((), jnp.int32),
+                         lengths=lengths)
+    if cfg.reinit_when_stuck:
+        stuck = jnp.all(jnp.abs(jnp.diff(lengths)) <= cfg.stuck_diff)
+        key, sub = jax.random.split(state.key)
+        actor, critic = _draw(sub, cfg)
+        pick = lambda a, b: jax.tree.map(lambda p, q: jnp.where(stuck, p, q), a, b)  # noqa: E731
+        new = new._replace(actor=pick(actor, state.actor), critic=pick(critic, state.critic),
+                           key=key)
+    return jax.tree.map(lambda a, b: jnp.where(active, a, b), new, state)

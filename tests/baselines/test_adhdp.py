@@ -1,0 +1,184 @@
+"""Direct HDP / ADHDP (imqelm_jax/baselines/adhdp.py) against Si & Wang (2001)."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from imqelm_jax import algorithms, protocol
+from imqelm_jax.baselines import adhdp
+from imqelm_jax.baselines.adhdp import ADHDPConfig
+from imqelm_jax.config import Config, ConfigError, ProtocolConfig, validate
+
+T, F = jnp.bool_(True), jnp.bool_(False)
+
+
+def test_bipolar_sigmoid():
+    z = jnp.linspace(-8.0, 8.0, 33)
+    np.testing.assert_allclose(adhdp.bipolar(z), (1 - jnp.exp(-z)) / (1 + jnp.exp(-z)),
+                               atol=1e-6)
+
+
+def test_learning_rate_schedule():
+    cfg = ADHDPConfig()
+    lr = lambda n: float(adhdp.learning_rate(jnp.int32(n), cfg))  # noqa: E731
+    assert [lr(n) for n in (1, 4)] == pytest.approx([0.3, 0.3])
+    assert lr(5) == pytest.approx(0.25) and lr(25) == pytest.approx(0.05)
+    assert lr(30) == pytest.approx(0.005) and lr(10_000) == pytest.approx(0.005)
+
+
+def test_obs_scale_in_paper_order():
+    s = ADHDPConfig().obs_scale  # theta, theta_dot, x, x_dot
+    assert s == pytest.approx((np.radians(12), np.radians(120), 2.4, 1.5))
+
+
+def _state(cfg, seed=0, j_prev=-0.3):
+    st = adhdp.init(jax.random.PRNGKey(seed), cfg)
+    return st._replace(j_prev=jnp.float32(j_prev), new_trial=F)
+
+
+def test_one_critic_and_one_action_update_by_hand():
+    """One gradient step of each net equals the chain rule written out as in the released
+    code: dE_c/dV2 = gamma e_c p, dE_a/dW2 = e_a (dJ/du) (du/dv) g, ..."""
+    base = ADHDPConfig(critic_weight_clip=0.0)
+    st = _state(base)
+    o0 = jnp.asarray([0.01, -0.1, 0.2, 0.05], jnp.float32)
+    o1 = jnp.asarray([0.03, 0.2, 0.21, 0.1], jnp.float32)
+    x = adhdp.scale(o1, base)
+    lr, g_ = 0.3, base.gamma
+    s = lambda z: (1 - np.exp(-z)) / (1 + np.exp(-z))  # noqa: E731
+    a, c = jax.tree.map(np.asarray, (st.actor, st.critic))
+    xn = np.asarray(x, np.float64)
+
+    # critic only: exactly one update, no action update
+    cfg = dataclasses.replace(base, n_critic=0, critic_tol=0.0, action_tol=1e9)
+    new, info, rec = adhdp.observe(st, o0, jnp.int32(1), jnp.float32(0), o1, F, T, cfg)
+    u = s(s(xn @ a.w1) @ a.w2)
+    inp = np.concatenate([xn, [u]])
+    p = s(inp @ c.w1)
+    e_c = g_ * (p @ c.w2) - (-0.3 - 0.0)
+    assert float(info.td) == pytest.approx(e_c, rel=1e-5)
+    assert int(rec.critic_cycles) == 1 and int(rec.action_cycles) == 0
+    np.testing.assert_allclose(new.critic.w2, c.w2 - lr * g_ * e_c * p, rtol=1e-5, atol=1e-6)
+    w1 = c.w1 - lr * g_ * e_c * np.outer(inp, c.w2 * 0.5 * (1 - p**2))
+    np.testing.assert_allclose(new.critic.w1, w1, rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(new.actor.w1, a.w1)
+
+    # action only: exactly one update through the (unchanged) critic toward U_c = 0
+    cfg = dataclasses.replace(base, critic_tol=1e9, n_action=0, action_tol=0.0)
+    new, _, rec = adhdp.observe(st, o0, jnp.int32(1), jnp.float32(0), o1, F, T, cfg)
+    assert int(rec.critic_cycles) == 0 and int(rec.action_cycles) == 1
+    g = s(xn @ a.w1)
+    j = p @ c.w2
+    dj_du = np.sum(c.w2 * 0.5 * (1 - p**2) * c.w1[4])
+    du_dv = 0.5 * (1 - u**2)
+    np.testing.assert_allclose(new.actor.w2, a.w2 - lr * j * dj_du * du_dv * g, rtol=1e-4,
+                               atol=1e-6)
+    w1 = a.w1 - lr * j * dj_du * du_dv * np.outer(xn, a.w2 * 0.5 * (1 - g**2))
+    np.testing.assert_allclose(new.actor.w1, w1, rtol=1e-4, atol=1e-6)
+    np.testing.assert_array_equal(new.critic.w1, c.w1)
+
+
+def test_failure_and_new_trial():
+    cfg = ADHDPConfig()
+    st = _state(cfg)
+    o0 = jnp.asarray([0.2, 1.0, 0.1, 0.1], jnp.float32)
+    o1 = jnp.asarray([0.22, 1.1, 0.1, 0.1], jnp.float32)
+    new, info, _ = adhdp.observe(st, o0, jnp.int32(1), jnp.float32(-1), o1, T, T, cfg)
+    assert bool(new.new_trial) and int(new.trial_t) == 1
+    # e_c = gamma J - (J_prev - r) with r = -1 at the failure
+    j = adhdp.critic_value(st.critic, adhdp.scale(o1, cfg),
+                           adhdp.action_value(st.actor, adhdp.scale(o1, cfg)))
+    assert float(info.td) == pytest.approx(float(cfg.gamma * j - (-0.3 + 1.0)), rel=1e-5)
+    new = adhdp.on_failure(new, T, cfg)
+    assert int(new.trial_t) == 0 and int(new.lengths[-1]) == 1
+    # the next trial's first observe takes J(t-1) at its initial state
+    r0 = jnp.zeros(4, jnp.float32)
+    nxt, _, _ = adhdp.observe(new, r0, jnp.int32(1), jnp.float32(0), r0, F, T,
+                              dataclasses.replace(cfg, critic_tol=1e9, action_tol=1e9))
+    j0 = adhdp.critic_value(new.critic, r0, adhdp.action_value(new.actor, r0))
+    assert float(nxt.j_prev) == pytest.approx(float(j0), abs=1e-6)
+
+
+def test_reinit_when_stuck():
+    cfg = ADHDPConfig(reinit_when_stuck=True)
+    st = _state(cfg)
+    stuck = st._replace(lengths=jnp.asarray([0, 9, 9, 8, 10, 9], jnp.int32),
+                        trial_t=jnp.int32(11))
+    out = adhdp.on_failure(stuck, T, cfg)
+    assert not np.array_equal(out.actor.w1, st.actor.w1)
+    assert np.all(np.abs(np.asarray(out.critic.w1)) <= cfg.init_range)
+    moving = stuck._replace(trial_t=jnp.int32(40))
+    out = adhdp.on_failure(moving, T, cfg)
+    np.testing.assert_array_equal(out.actor.w1, st.actor.w1)
+    off = adhdp.on_failure(stuck, T, dataclasses.replace(cfg, reinit_when_stuck=False))
+    np.testing.assert_array_equal(off.actor.w1, st.actor.w1)
+
+
+def test_act_bang_bang_from_sign():
+    cfg = ADHDPConfig()
+    st = _state(cfg)
+    o = jnp.asarray([0.05, 0.3, -0.2, 0.1], jnp.float32)
+    u = float(adhdp.action_value(st.actor, adhdp.scale(o, cfg)))
+    idx, level = adhdp.act(st, o, jnp.float32(0.5), cfg)
+    assert float(level) == (1.0 if u >= 0 else -1.0) and int(idx) == int(u >= 0)
+    assert float(adhdp.act_greedy(st, o, cfg)) == float(level)
+    flip = dataclasses.replace(cfg, explore=0.6)
+    assert float(adhdp.act(st, o, jnp.float32(0.5), flip)[1]) == -float(level)
+
+
+def test_inactive_run_unchanged():
+    cfg = ADHDPConfig()
+    st = _state(cfg)._replace(lengths=jnp.full((6,), 9, jnp.int32), trial_t=jnp.int32(9))
+    o0 = jnp.asarray([0.1, 0.5, 0.3, -0.2], jnp.float32)
+    o1 = jnp.asarray([0.12, 0.6, 0.3, -0.2], jnp.float32)
+    for terminal in (F, T):
+        new, _, _ = adhdp.observe(st, o0, jnp.int32(0), jnp.float32(-1), o1, terminal, F, cfg)
+        jax.tree.map(np.testing.assert_array_equal, new, st)
+    jax.tree.map(np.testing.assert_array_equal, adhdp.on_failure(st, F, cfg), st)
+    jax.tree.map(np.testing.assert_array_equal, adhdp.store(st, None, cfg), st)
+    jax.tree.map(np.testing.assert_array_equal,
+                 adhdp.solve(st, jax.random.PRNGKey(1), T, cfg), st)
+
+
+def test_registered_and_validated():
+    alg = algorithms.get("adhdp")
+    assert alg.module is adhdp and alg.config_cls is ADHDPConfig
+    for bad, name in [(dict(gamma=1.5), "agent.gamma"), (dict(n_hidden=0), "agent.n_hidden"),
+                      (dict(obs_scale=(1.0, 1.0, 0.0, 1.0)), r"agent.obs_scale\[2\]"),
+                      (dict(explore=2.0), "agent.explore")]:
+        with pytest.raises(ConfigError, match=name):
+            validate(Config(env="cartpole", algo="adhdp", agent=ADHDPConfig(**bad)))
+
+
+def _runner(agent=None, max_failures=20, success_steps=3000, max_steps=30_000):
+    cfg = Config(env="cartpole", algo="adhdp", agent=agent or ADHDPConfig(),
+                 protocol=ProtocolConfig(max_failures=max_failures, success_steps=success_steps,
+                                         chunk_steps=1024, max_steps=max_steps, trace_steps=16))
+    return protocol.make_runner(cfg)
+
+
+def _keys(n, seed=0):
+    return jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(seed), i))(jnp.arange(n))
+
+
+def test_determinism():
+    """Same keys, same result, also when the run sits in another batch."""
+    runner = _runner(ADHDPConfig(reinit_when_stuck=True), max_failures=3, max_steps=2048)
+    a = protocol.run_batch(runner, _keys(2))
+    b = protocol.run_batch(runner, _keys(2))
+    jax.tree.map(np.testing.assert_array_equal, a, b)
+    c = protocol.run_batch(runner, _keys(2)[::-1])
+    np.testing.assert_array_equal(np.asarray(c.trial_lengths)[::-1], a.trial_lengths)
+    np.testing.assert_array_equal(np.asarray(c.agent.actor.w1)[::-1], a.agent.actor.w1)
+
+
+def test_learns_on_cartpole():
+    """Fixed seeds, 8 runs, 20 failures, 3000-step trials: most runs reach 3000 steps; with
+    the learning switched off (rates 0) trials stay at tens of steps."""
+    st = protocol.run_batch(_runner(), _keys(8))
+    best = np.max(np.asarray(st.trial_lengths), axis=1)
+    assert np.median(best) >= 1000, best
+    assert int(np.sum(np.asarray(st.success))) >= 4

@@ -1,0 +1,57 @@
+from dataclasses import replace
+
+import pytest
+
+from imqelm_jax import config as C
+
+
+@pytest.mark.parametrize("field,value,match", [
+    ("gamma", 1.5, r"agent.gamma must be in \[0.0, 1.0\]"),
+    ("kappa", 0.0, r"agent.kappa must be in \(0.0, 1.0\]"),
+    ("gamma", "x", r"agent.gamma must be a number"),
+    ("gamma", float("nan"), r"agent.gamma must be a finite number"),
+    ("n_hidden", 0, r"agent.n_hidden must be an integer in \[1, 1024\]"),
+    ("solver", "sgd", r"agent.solver must be one of"),
+    ("temperature", -1.0, r"agent.temperature"),
+])
+def test_bad_agent_values_name_the_field(field, value, match):
+    cfg = replace(C.Config(), agent=replace(C.AgentConfig(), **{field: value}))
+    with pytest.raises(C.ConfigError, match=match):
+        C.validate(cfg)
+
+
+def test_bad_env_and_algo():
+    with pytest.raises(C.ConfigError, match="env must be one of"):
+        C.validate(replace(C.Config(), env="moon"))
+    with pytest.raises(C.ConfigError, match="algo must be one of"):
+        C.for_algo(C.Config(), "dqn")
+
+
+def test_ablation_is_the_same_agent_with_im_off():
+    a = C.for_algo(C.preset("paper"), "im-q-elm")
+    b = C.for_algo(C.preset("paper"), "q-elm")
+    assert a.agent.effective_xi > 0 and b.agent.effective_xi == 0
+    assert replace(a.agent, intrinsic=False) == b.agent
+
+
+def test_paper_preset_values():
+    a = C.preset("paper").agent
+    assert (a.gamma, a.kappa, a.n_hidden) == (0.86, 0.92, 8)
+    C.validate(C.preset("paper"))
+
+
+def test_overrides_and_round_trip():
+    cfg = C.with_overrides(C.Config(), {"agent.xi": "0.3", "protocol.max_failures": "7",
+                                        "agent.intrinsic": "false"})
+    assert cfg.agent.xi == 0.3 and cfg.protocol.max_failures == 7 and not cfg.agent.intrinsic
+    assert C.from_dict(C.to_dict(cfg)) == cfg
+    with pytest.raises(C.ConfigError, match="unknown config field"):
+        C.with_overrides(C.Config(), {"agent.nope": 1})
+    with pytest.raises(C.ConfigError, match="agent.xi must be a float"):
+        C.with_overrides(C.Config(), {"agent.xi": "abc"})
+
+
+def test_chunk_must_hold_whole_solve_blocks():
+    cfg = replace(C.Config(), protocol=replace(C.ProtocolConfig(), chunk_steps=100))
+    with pytest.raises(C.ConfigError, match="chunk_steps must be a multiple"):
+        C.validate(cfg)

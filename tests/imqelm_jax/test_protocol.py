@@ -1,0 +1,71 @@
+from dataclasses import replace
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from imqelm_jax import config as C
+from imqelm_jax import protocol as P
+
+
+def _keys(idx):
+    base = jax.random.PRNGKey(7)
+    return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.asarray(idx))
+
+
+def _run(cfg, idx):
+    runner = P.make_runner(cfg)
+    st = P.run_batch(runner, _keys(idx))
+    return P.summarize_runs(st, cfg, 0.01), st
+
+
+def test_run_result_does_not_depend_on_batch_size_or_position(small_cfg):
+    full, st_full = _run(small_cfg, [0, 1, 2, 3])
+    part, st_part = _run(small_cfg, [3, 1])
+    for k in ("failures", "steps", "trial_lengths", "success"):
+        np.testing.assert_array_equal(full[k][[3, 1]], part[k])
+    np.testing.assert_array_equal(st_full.agent.q.beta[3], st_part.agent.q.beta[0])
+
+
+def test_finished_runs_are_masked(small_cfg):
+    runner = P.make_runner(small_cfg)
+    st = P.run_batch(runner, _keys([0, 1]))
+    assert bool(jnp.all(st.done))
+    again = runner.chunk(jax.tree.map(jnp.copy, st), jnp.asarray(999, jnp.int32))
+    for a, b in zip(jax.tree.leaves(st), jax.tree.leaves(again), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_protocol_bookkeeping(small_cfg):
+    s, st = _run(small_cfg, [0, 1, 2])
+    p = small_cfg.protocol
+    for i in range(3):
+        tl = s["trial_lengths"][i]
+        run = tl[tl >= 0]
+        assert run.sum() == s["steps"][i]  # every step belongs to a recorded trial
+        if s["success"][i]:
+            assert run[-1] == p.success_steps and s["failures"][i] == run.size - 1
+            assert 0 <= s["balance_time_s"][i] <= p.success_steps * 0.01
+        else:
+            assert s["failures"][i] == p.max_failures + 1
+
+
+def test_nan_state_is_a_counted_failure_not_propagated(small_cfg):
+    cfg = replace(small_cfg, env_overrides=(("dt", 1e6),))  # the integrator blows up
+    s, st = _run(cfg, [0, 1])
+    assert (s["nonfinite_failures"] > 0).all()
+    for leaf in jax.tree.leaves((st.obs, st.env_state, st.agent.q.beta)):
+        assert bool(jnp.all(jnp.isfinite(leaf)))
+
+
+def test_learning_regression():
+    """Fixed seeds, small batch, short budget: trials must get much longer than at first."""
+    cfg = C.preset("paper")
+    cfg = replace(cfg, protocol=replace(cfg.protocol, max_failures=40, success_steps=2000,
+                                        max_steps=200_000))
+    s, _ = _run(cfg, list(range(8)))
+    tl = s["trial_lengths"].astype(float)
+    tl[tl < 0] = np.nan
+    first = np.nanmean(tl[:, :5])
+    last = np.nanmean(tl[:, 30:41])
+    assert last > 4 * first, (first, last)

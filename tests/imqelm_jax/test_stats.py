@@ -1,0 +1,30 @@
+import numpy as np
+
+from imqelm_jax import stats
+
+
+def test_wilson_interval_contains_rate_and_handles_extremes():
+    lo, hi = stats.wilson_interval(60, 60)
+    assert np.isclose(hi, 1.0) and 0.9 < lo < 1.0
+    lo, hi = stats.wilson_interval(0, 10)
+    assert lo == 0.0 and 0 < hi < 0.35
+
+
+def test_summary_counts_failures_over_successful_runs_only():
+    s = stats.summarize(np.array([True, True, False]), np.array([3, 5, -1]),
+                        np.array([1.0, 2.0, np.nan]), np.array([100, 200, 300]))
+    assert s["success_rate"] == 2 / 3 and s["failures_median"] == 4.0
+    assert s["balance_time_s_median"] == 1.5 and s["n_runs"] == 3
+
+
+def test_paired_difference_detects_a_real_gap():
+    rng = np.random.default_rng(0)
+    a = rng.random(200) < 0.9
+    b = rng.random(200) < 0.3
+    d = stats.paired_difference(a, b, np.where(a, 10, 201), np.where(b, 50, 201))
+    assert d["success_rate_diff_ci95"][0] > 0.4 and d["mcnemar_p"] < 1e-6
+
+
+def test_mcnemar_symmetric():
+    assert stats.mcnemar_exact(5, 5) == 1.0
+    assert np.isclose(stats.mcnemar_exact(0, 6), 2 / 64)
