@@ -40,13 +40,19 @@ def _torque_limit(p):
     return float(p.max_force) * float(p.R) / 2
 
 
-def _analytic_rollout(y0, torques, p):
+@jax.jit
+def _analytic_scan(y0, torques, p):
     def body(y, tau):
         y = twip.integrate(y, tau, p)
         return y, y
 
-    out = jax.lax.scan(body, jnp.asarray(y0, jnp.float32), jnp.asarray(torques, jnp.float32))
-    return np.asarray(out[1], np.float64)
+    return jax.lax.scan(body, y0, torques)[1]
+
+
+def _analytic_rollout(y0, torques, p):
+    """States after each step of the analytic model (params traced: one compile per shape)."""
+    out = _analytic_scan(jnp.asarray(y0, jnp.float32), jnp.asarray(torques, jnp.float32), p)
+    return np.asarray(out, np.float64)
 
 
 def _until_far(a):
