@@ -108,17 +108,11 @@ def build_configs(args):
 def _check_env_overrides(cfg):
     import envs
     from imqelm_jax import config as C
-    from imqelm_jax.protocol import env_params
 
     params = envs.make(cfg.env).default_params()
-    names = set(params.__dataclass_fields__)
-    for k, v in cfg.env_overrides:
-        if k not in names:
-            raise C.ConfigError(f"unknown {cfg.env} parameter {k!r}; "
-                                f"known: {', '.join(sorted(names))}")
-        if not math.isfinite(v):
-            raise C.ConfigError(f"env parameter {k} must be finite, got {v}")
-    env_params(cfg)
+    static = {"substeps"}
+    C.validate_env_overrides(cfg.env, cfg.env_overrides,
+                             set(params.__dataclass_fields__) - static)
 
 
 def run_algo(cfg, n_runs: int, seed: int, progress: bool = True):

@@ -195,6 +195,28 @@ def validate(cfg: Config) -> Config:
     return cfg
 
 
+#: env parameters that must be strictly positive, with an upper bound; any other parameter
+#: must be finite and >= 0 (frictions, reset half-widths, inertias of optional parts)
+_ENV_POSITIVE = {
+    "dt": 1.0, "max_force": 1e4, "theta_threshold": 3.2, "x_threshold": math.inf,
+    "reward_band": 3.2, "m": 1e4, "m_w": 1e4, "R": 10.0, "L": 10.0, "f": 10.0,
+    "g": 100.0, "gravity": 100.0, "masscart": 1e4, "masspole": 1e4, "length": 100.0,
+    "J_theta": 1e4, "J_phi": 1e4, "J_w": 1e4,
+}
+
+
+def validate_env_overrides(env: str, overrides, known) -> None:
+    """Each (name, value) must name a parameter of ``env`` and lie in its range."""
+    for name, value in overrides:
+        if name not in known:
+            raise ConfigError(f"unknown {env} parameter {name!r}; known: "
+                              f"{', '.join(sorted(known))}")
+        if name in _ENV_POSITIVE:
+            _check_number(f"env.{name}", value, 0.0, _ENV_POSITIVE[name], lo_open=True)
+        else:
+            _check_number(f"env.{name}", value, 0.0, 1e6)
+
+
 # ---------------------------------------------------------------- presets and algorithms
 
 def algo_names() -> tuple[str, ...]:

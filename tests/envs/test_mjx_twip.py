@@ -4,6 +4,8 @@ envs/assets/twip.xml run by MuJoCo (C engine, float64) and by MJX (JAX, float32)
 Tolerances and their reasons are in docs/mjx_check.md.
 """
 
+import functools
+
 import brax.envs
 import jax
 import jax.numpy as jnp
@@ -61,19 +63,40 @@ def _until_far(a):
     return int(np.argmax(far)) if far.any() else len(a)
 
 
-def _cases(p, n_cases=8, n_steps=60, seed=0):
-    """(y0, equal-torque sequence) pairs: zero torque, full torque each way, random
-    piecewise-constant torques held 5 steps, from varied initial states."""
+def _lqr_gain(p):
+    """A stabilising linear feedback ``F = k . [theta, theta_dot, x, x_dot]`` (N) for ``p``."""
+    import scipy.linalg
+
+    A, B = (np.asarray(v, np.float64) for v in twip.linear_model(p))
+    S = scipy.linalg.solve_continuous_are(A, B, np.diag([10.0, 1.0, 10.0, 1.0]), np.eye(1))
+    return -(B.T @ S)[0]
+
+
+@functools.partial(jax.jit, static_argnums=3)
+def _analytic_closed_loop(y0, k, p, n_steps):
+    """The analytic model under ``F = clip(k . obs, +-max_force)``: states after each step."""
+
+    def body(y, _):
+        force = jnp.clip(k @ y[:4], -p.max_force, p.max_force)
+        y = twip.integrate(y, twip.force_to_torques(force, p), p)
+        return y, y
+
+    return jax.lax.scan(body, y0, None, length=n_steps)[1]
+
+
+def _cases(p, n_cases=8, n_steps=80, seed=0):
+    """(y0, equal-torque sequence) pairs from varied initial states: zero torque, full torque
+    each way, and random piecewise-constant torques held 5 steps (open loop: each falls)."""
     rng = np.random.default_rng(seed)
     lim = _torque_limit(p)
     out = []
-    for k in range(n_cases):
+    for i in range(n_cases):
         y0 = np.zeros(6)
         y0[:4] = rng.uniform([-0.2, -1.0, -0.5, -0.5], [0.2, 1.0, 0.5, 0.5])
-        if k == 0:
+        if i == 0:
             u = np.zeros(n_steps)
-        elif k in (1, 2):
-            u = np.full(n_steps, lim if k == 1 else -lim)
+        elif i in (1, 2):
+            u = np.full(n_steps, lim if i == 1 else -lim)
         else:
             u = np.repeat(rng.uniform(-lim, lim, n_steps // 5 + 1), 5)[:n_steps]
         out.append((y0, np.stack([u, u], 1)))
@@ -209,61 +232,101 @@ def test_tolerance_catches_a_one_percent_model_error():
         assert worst > 3.0, worst
 
 
+# --- closed loop: the same feedback law on both models, near upright for 300 steps ---------------
+
+
+@pytest.mark.parametrize("variant", sorted(VARIANTS))
+def test_mujoco_closed_loop_matches_analytic(variant):
+    """Under a stabilising feedback the discrepancy is not amplified by the unstable pole, so the
+    two models can be compared over a long horizon near upright (3 s)."""
+    p = VARIANTS[variant]
+    k = _lqr_gain(p)
+    m = mjx_twip.load_mj_model(p)
+    d = mujoco.MjData(m)
+    n_sub = mjx_twip.substeps_for(m, p)
+    for y0 in ([0.1, 0.0, 0.0, 0.0, 0, 0], [-0.05, 0.5, 0.3, -0.2, 0, 0]):
+        a = np.asarray(_analytic_closed_loop(jnp.asarray(y0, jnp.float32),
+                                             jnp.asarray(k, jnp.float32), p, 300))
+        th, thd, x, xd = y0[:4]
+        d.qpos[:] = [x, th, x / p.R - th, x / p.R - th]
+        d.qvel[:] = [xd, thd, xd / p.R - thd, xd / p.R - thd]
+        b = np.zeros((300, 4))
+        for i in range(300):
+            obs = np.array([d.qpos[1], d.qvel[1], d.qpos[0], d.qvel[0]])
+            force = np.clip(k @ obs, -p.max_force, p.max_force)
+            d.ctrl[:] = force * p.R / 2
+            mujoco.mj_step(m, d, nstep=n_sub)
+            b[i] = d.qpos[1], d.qvel[1], d.qpos[0], d.qvel[0]
+        assert np.abs(a[:, 0]).max() < 0.25 and np.abs(a[-1, 0]) < 0.01  # it balances
+        assert np.abs(a[:, 0] - b[:, 0]).max() < TOL_THETA
+        assert np.abs(a[:, 2] - b[:, 2]).max() < TOL_X
+
+
 # --- MJX through Brax: the registered env, batched, with auto-reset -----------------------------
 
 
 def test_mjx_env_matches_analytic_and_auto_resets():
     """``imqelm_twip_mjx`` from ``brax.envs.create`` (Episode, Vmap and AutoReset wrappers),
-    driven by force sequences, follows the analytic model from the same initial states until
-    it tilts past THETA_FAR (its fall threshold here), then restores its initial state."""
-    n_envs, n_steps = 8, 80
+    batched, follows the analytic model from the same initial states: envs 0-7 under open-loop
+    force sequences until the body tilts past THETA_FAR (its fall threshold here), when the
+    auto-reset must restore the initial state; envs 8-9 under a balancing feedback throughout."""
+    n_envs, n_open, n_steps = 10, 8, 150
     env = brax.envs.create(
         be.TWIP_MJX_NAME, episode_length=1000, auto_reset=True, batch_size=n_envs,
         theta_threshold=THETA_FAR, x_threshold=10.0,
-        init_theta=0.2, init_theta_dot=1.0, init_x=0.5, init_x_dot=0.5,
+        init_theta=0.1, init_theta_dot=0.5, init_x=0.5, init_x_dot=0.3,
     )
     u = env.unwrapped
     assert isinstance(u, mjx_twip.MJXTWIPEnv) and u.backend == "mjx"
     assert env.observation_size == 4 and env.action_size == 1
     p = u.params
+    k = _lqr_gain(p)
     rng = np.random.default_rng(3)
-    acts = np.repeat(rng.uniform(-1, 1, (n_envs, n_steps // 5, 1)), 5, axis=1)
-    acts[0] = 0.0
-    acts[1] = 1.0
-    acts = jnp.asarray(acts, jnp.float32)
+    open_loop = np.repeat(rng.uniform(-1, 1, (n_envs, n_steps // 5, 1)), 5, axis=1)
+    open_loop[0] = 0.0
+    open_loop[1] = 1.0
+    open_loop[n_open:] = 0.0
+    gate = (np.arange(n_envs) >= n_open).astype(np.float32)[:, None]  # 1: feedback
+    k_action = jnp.asarray(k / float(p.max_force), jnp.float32)
 
     @jax.jit
-    def run(key, acts):
+    def run(key, open_loop):
         s0 = env.reset(key)
 
-        def body(s, a):
+        def body(s, a_open):
+            a = jnp.clip(a_open + gate * (s.obs @ k_action)[:, None], -1.0, 1.0)
             s = env.step(s, a)
-            return s, (s.obs, s.done, s.info["steps"])
+            return s, (s.obs, s.done, s.info["steps"], a)
 
-        _, traj = jax.lax.scan(body, s0, jnp.swapaxes(acts, 0, 1))
+        _, traj = jax.lax.scan(body, s0, jnp.swapaxes(open_loop, 0, 1))
         return s0, traj
 
     with jax.default_matmul_precision("float32"):
-        s0, (obs, done, steps) = run(jax.random.PRNGKey(7), acts)
-    obs, done, steps = (np.swapaxes(np.asarray(v), 0, 1) for v in (obs, done, steps))
+        s0, traj = run(jax.random.PRNGKey(7), jnp.asarray(open_loop, jnp.float32))
+    obs, done, steps, acts = (np.swapaxes(np.asarray(v), 0, 1) for v in traj)
     y0 = np.asarray(jax.vmap(mjx_twip.from_data)(s0.pipeline_state))
     np.testing.assert_allclose(y0[:, :4], np.asarray(s0.obs), rtol=1e-6)
-    assert np.all(np.abs(y0[:, 0]) <= 0.2 + 1e-6)
 
-    forces = np.asarray(acts)[..., 0] * float(p.max_force)
     n_reset = 0
     for i in range(n_envs):
-        torques = np.stack([forces[i] * p.R / 2] * 2, axis=1)
-        a = _analytic_rollout(y0[i], torques, p)
+        if i < n_open:  # the same force sequence, open loop
+            torques = np.repeat(acts[i] * float(p.max_force) * p.R / 2, 2, axis=1)
+            a = _analytic_rollout(y0[i], torques, p)
+        else:  # the same feedback law
+            a = np.asarray(_analytic_closed_loop(jnp.asarray(y0[i], jnp.float32),
+                                                 jnp.asarray(k, jnp.float32), p, n_steps))
         n = _until_far(a)
         assert n >= 10
         np.testing.assert_array_less(np.abs(a[:n, 0] - obs[i, :n, 0]), TOL_THETA)
         np.testing.assert_array_less(np.abs(a[:n, 2] - obs[i, :n, 2]), TOL_X)
         assert not done[i, :n].any()
-        if n < n_steps:
+        if i >= n_open:
+            assert n == n_steps and np.abs(a[-1, 0]) < 0.02  # balanced throughout
+        else:
+            assert n < n_steps
             # done on the step the body passes THETA_FAR, and the initial state is back
             assert done[i, n] == 1.0
             np.testing.assert_allclose(obs[i, n], y0[i, :4], rtol=1e-6, atol=1e-7)
             assert steps[i, n] == n + 1  # EpisodeWrapper's count; zeroed on the next step
             n_reset += 1
-    assert n_reset >= 4
+    assert n_reset == n_open
