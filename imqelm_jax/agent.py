@@ -47,6 +47,11 @@ class Replay(NamedTuple):
     h_s: chex.Array  # (N, A, k) evaluation features at (s, a) for every a
     h_next: chex.Array  # (N, A, k) evaluation features at (s', a) for every a
     h_actor: chex.Array  # (N, k) action-ELM features at s
+    # Gram matrices of the valid rows, kept up to date block by block (the features are
+    # fixed, so a solve needs no pass over the buffer to form them); recomputed exactly by
+    # begin_chunk so that float32 round-off cannot accumulate
+    gram_q: chex.Array  # (p, p) sum of phi(s, a) phi(s, a)^T
+    gram_a: chex.Array  # (k, k) sum of h_actor h_actor^T
     ptr: chex.Array  # () int32 next slot (a multiple of the block size)
 
 
@@ -104,6 +109,8 @@ def init(key: chex.PRNGKey, cfg: AgentConfig) -> AgentState:
             h_s=jnp.zeros((n, na, k), f32),
             h_next=jnp.zeros((n, na, k), f32),
             h_actor=jnp.zeros((n, k), f32),
+            gram_q=jnp.zeros((_n_qparams(cfg), _n_qparams(cfg)), f32),
+            gram_a=jnp.zeros((k, k), f32),
             ptr=jnp.zeros((), jnp.int32),
         ),
         temperature=jnp.asarray(cfg.temperature, f32),
@@ -125,7 +132,7 @@ def _levels(cfg: AgentConfig) -> chex.Array:
 def q_features(q: elm.ELM, obs: chex.Array, level: chex.Array, cfg: AgentConfig) -> chex.Array:
     """Hidden features of the evaluation ELM at (s, a); the force enters as its level in
     [-1, 1] so that it is on the same scale as the scaled state."""
-    x = jnp.concatenate([_scale(obs, cfg), level[None]])
+    x = jnp.concatenate([_scale(obs, cfg), cfg.action_input_gain * level[None]])
     return elm.features(q, x, cfg.activation)
 
 
@@ -281,7 +288,23 @@ def store(state: AgentState, block: Transition, cfg: AgentConfig) -> AgentState:
         return jax.lax.dynamic_update_slice_in_dim(
             buf, jnp.where(mask, val.astype(buf.dtype), old), at, axis=0)
 
+    levels = _levels(cfg)
+    old_a = jax.lax.dynamic_slice_in_dim(rep.action, at, m)
+    old_w = jax.lax.dynamic_slice_in_dim(rep.valid, at, m)
+    old_hs = jax.lax.dynamic_slice_in_dim(rep.h_s, at, m)
+    old_ha = jax.lax.dynamic_slice_in_dim(rep.h_actor, at, m)
+    new_w = jnp.where(keep, block.valid, old_w)
+    new_a = jnp.where(keep, block.action, old_a)
+    new_hs = jnp.where(keep[:, None, None], block.h_s, old_hs)
+    new_ha = jnp.where(keep[:, None], block.h_actor, old_ha)
+    x_old = phi(old_hs[jnp.arange(m), old_a], levels[old_a], cfg)
+    x_new = phi(new_hs[jnp.arange(m), new_a], levels[new_a], cfg)
+    gram_q = rep.gram_q + (x_new * new_w[:, None]).T @ x_new - (x_old * old_w[:, None]).T @ x_old
+    gram_a = (rep.gram_a + (new_ha * new_w[:, None]).T @ new_ha
+              - (old_ha * old_w[:, None]).T @ old_ha)
+
     replay = Replay(
+        gram_q=gram_q, gram_a=gram_a,
         obs=put(rep.obs, block.obs), next_obs=put(rep.next_obs, block.next_obs),
         action=put(rep.action, block.action), r_ex=put(rep.r_ex, block.r_ex),
         terminal=put(rep.terminal, block.terminal), valid=put(rep.valid, block.valid),
@@ -314,13 +337,29 @@ def on_failure(state: AgentState, active: chex.Array, cfg: AgentConfig) -> Agent
     )
 
 
+def _exact_grams(rep: Replay, cfg: AgentConfig) -> Replay:
+    n_idx = jnp.arange(cfg.replay_size)
+    x_sa = phi(rep.h_s[n_idx, rep.action], _levels(cfg)[rep.action], cfg)
+    w = rep.valid[:, None]
+    return rep._replace(gram_q=(x_sa * w).T @ x_sa, gram_a=(rep.h_actor * w).T @ rep.h_actor)
+
+
+def begin_chunk(state: AgentState, active: chex.Array, cfg: AgentConfig) -> AgentState:
+    """Called by the protocol at the start of each chunk: exact Gram matrices."""
+    rep = state.replay
+    exact = _exact_grams(rep, cfg)
+    return state._replace(replay=rep._replace(
+        gram_q=jnp.where(active, exact.gram_q, rep.gram_q),
+        gram_a=jnp.where(active, exact.gram_a, rep.gram_a)))
+
+
 def _refresh_features(q: elm.ELM, actor: elm.ELM, rep: Replay, cfg: AgentConfig) -> Replay:
     """Recomputes the cached features after the hidden layers were re-drawn."""
-    return rep._replace(
+    return _exact_grams(rep._replace(
         h_s=jax.vmap(lambda o: q_features_all(q, o, cfg))(rep.obs),
         h_next=jax.vmap(lambda o: q_features_all(q, o, cfg))(rep.next_obs),
         h_actor=jax.vmap(lambda o: elm.features(actor, _scale(o, cfg), cfg.activation))(rep.obs),
-    )
+    ), cfg)
 
 
 def solve(state: AgentState, key: chex.PRNGKey, active: chex.Array, cfg: AgentConfig):
@@ -366,7 +405,7 @@ def solve(state: AgentState, key: chex.PRNGKey, active: chex.Array, cfg: AgentCo
     fall = cfg.gamma * motivation.fallen_value(cfg.gamma) * rep.terminal
     eye = jnp.eye(x_sa.shape[1], dtype=x_sa.dtype)
     xw = x_sa * w[:, None]
-    gram = xw.T @ x_sa + cfg.ridge * eye  # fixed features: one Gram for every sweep
+    gram = rep.gram_q + cfg.ridge * eye
 
     def sweep(vec0, _):
         q_sa = x_sa @ vec0
@@ -393,7 +432,9 @@ def solve(state: AgentState, key: chex.PRNGKey, active: chex.Array, cfg: AgentCo
     # the greedy force of eq. 8 at the buffer's states, which the action ELM learns (and,
     # for the single head, the second output F as the force change toward it)
     a_hat = levels[jnp.argmax(phi(rep.h_s, levels, cfg) @ vec, axis=1)]
-    a_beta = elm.solve(rep.h_actor, a_hat[:, None], cfg.ridge, w)
+    k = rep.h_actor.shape[1]
+    a_beta = jnp.linalg.solve(rep.gram_a + cfg.ridge * jnp.eye(k),
+                              (rep.h_actor * w[:, None]).T @ a_hat[:, None])
     if cfg.q_head == "single":
         h_sa = rep.h_s[n_idx, rep.action]
         f_beta = elm.solve(h_sa, (a_hat - levels[rep.action])[:, None], cfg.ridge, w)[:, 0]

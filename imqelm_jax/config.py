@@ -41,6 +41,9 @@ class AgentConfig:
     # how the two outputs [V, F] of the evaluation ELM make Q: "value_force" Q = V + a F,
     # "single" Q = V at input (s, a) with F fitted as a force correction (docs/paper.md)
     q_head: str = "value_force"
+    # the force enters the evaluation ELM's hidden layer as gain * level (0: Q's action
+    # dependence comes only from the a F term)
+    action_input_gain: float = 1.0
     weight_range: float = 1.0  # hidden weights ~ U[-w, w] on scaled inputs
     bias_range: float = 1.0  # hidden "thresholds" ~ U[-b, b]
     ridge: float = 1e-3  # 1/C of the ridge pseudo-inverse
@@ -151,6 +154,7 @@ def validate_agent(a: AgentConfig, prefix: str = "agent.") -> AgentConfig:
     _check_number(p + "min_temperature", a.min_temperature, 0.0, 1e3, lo_open=True)
     _check_choice(p + "solver", a.solver, SOLVERS)
     _check_choice(p + "q_head", a.q_head, Q_HEADS)
+    _check_number(p + "action_input_gain", a.action_input_gain, 0.0, 100.0)
     _check_int(p + "solve_every", a.solve_every, 1, 1_000_000)
     _check_int(p + "solver_iters", a.solver_iters, 1, 1000)
     _check_int(p + "replay_size", a.replay_size, 16, 1 << 20)

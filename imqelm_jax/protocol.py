@@ -187,6 +187,9 @@ def _chunk(rs: RunState, chunk_index: chex.Array, cfg: Config, params) -> RunSta
         ag = agent_lib.solve(ag, sk, ~rs.done, a_cfg)
         return rs._replace(agent=ag), None
 
+    begin = getattr(agent_lib, "begin_chunk", None)
+    if begin is not None:
+        rs = rs._replace(agent=begin(rs.agent, ~rs.done, a_cfg))
     rs, _ = jax.lax.scan(block, rs, (uniforms, solve_keys))
     return rs
 

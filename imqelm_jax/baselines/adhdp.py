@@ -15,7 +15,8 @@ algorithm of the protocol: pure, unbatched functions with the signatures of
   critic error ``e_c = alpha J(t) - [J(t-1) - r(t)]`` (alpha the discount, 0.95), gradient
   descent on ``e_c^2 / 2`` through ``J(t)``, up to ``n_critic`` extra cycles (50) while
   ``e_c^2 / 2 > critic_tol`` (0.05); then each critic weight matrix is divided by its largest
-  magnitude when that exceeds ``critic_weight_clip`` (1.5). Action error
+  magnitude when that exceeds ``critic_weight_clip`` (1.5), and J(t) is recomputed (the
+  released code goes on with the J from before that rescaling). Action error
   ``e_a = J(t) - U_c`` with ``U_c = 0``, gradient descent on ``e_a^2 / 2`` through the critic,
   up to ``n_action`` extra cycles (100) while ``e_a^2 / 2 > action_tol`` (0.005).
   Reward ``r`` is 0 each step and -1 at a failure (the protocol's ``terminal``; the band
@@ -26,10 +27,11 @@ algorithm of the protocol: pure, unbatched functions with the signatures of
 * At a new trial ``J(t-1)`` is the critic's value of the new initial state (with the action
   net's output there). With ``reinit_when_stuck`` both nets are re-drawn after a failure when
   the last ``stuck_history`` (6) trials' lengths differ pairwise in sequence by at most
-  ``stuck_diff`` (5) steps (the released code's restart rule). It is off by default: on
-  cart-pole (64 seeds, 200 failures) it changed nothing measurable (59 against 60 runs
-  succeeded), and with it a run can succeed by random restarts alone (2 of 8 runs with the
-  learning rates set to 0), which would blur what "failures before success" measures.
+  ``stuck_diff`` (5) steps (the released code's restart rule). It is off by default, so
+  that the baseline measures the learning rule: restarts alone (learning rates 0) balanced
+  16 of 64 cart-pole runs for 15000 steps within 200 failures. Measured with it on / off
+  (64 seeds, 200 failures, 15000 steps): cart-pole 59 / 60 runs succeeded, the robot
+  (twip) 60 / 46.
 """
 
 from __future__ import annotations
