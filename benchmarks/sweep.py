@@ -83,7 +83,9 @@ def build_configs(args):
             raise UsageError(f"--set takes FIELD=VALUE, got {item!r}")
         k, v = item.split("=", 1)
         overrides[k.strip()] = v.strip()
-    base = C.with_overrides(base, overrides)
+    proto = {k: v for k, v in overrides.items() if not k.startswith("agent.")}
+    agent_over = {k: v for k, v in overrides.items() if k.startswith("agent.")}
+    base = C.with_overrides(base, proto)
     env_over = []
     for item in args.env_set:
         if "=" not in item:
@@ -98,9 +100,17 @@ def build_configs(args):
              else [a.strip() for a in args.algos.split(",")])
     if not algos or any(not a for a in algos):
         raise UsageError("--algos must name at least one algorithm")
-    cfgs = {}
+    cfgs, used = {}, set()
     for a in algos:
-        cfgs[a] = C.validate(C.for_algo(base, a))
+        cfg = C.for_algo(base, a)
+        # agent overrides go to each algorithm whose config has the field
+        mine = {k: v for k, v in agent_over.items()
+                if k.split(".", 1)[1] in cfg.agent.__dataclass_fields__}
+        used |= set(mine)
+        cfgs[a] = C.validate(C.with_overrides(cfg, mine))
+    unused = set(agent_over) - used
+    if unused:
+        C.with_overrides(C.for_algo(base, algos[0]), {min(unused): agent_over[min(unused)]})
     _check_env_overrides(base)
     return n, cfgs
 

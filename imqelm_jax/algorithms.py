@@ -57,7 +57,6 @@ def _load_builtin() -> None:
     global _loaded
     if _loaded:
         return
-    _loaded = True
     from imqelm_jax import agent
     from imqelm_jax.config import AgentConfig, validate_agent
 
@@ -72,7 +71,5 @@ def _load_builtin() -> None:
                        "IM-Q-ELM: Q-learning with ELMs and the intrinsic reward of eq. 6"))
     register(Algorithm("q-elm", agent, AgentConfig, validate_agent, im(False),
                        "plain-RL ablation: the same agent with xi = 0 (Figs. 8, 9)"))
-    try:  # baselines register themselves when their package is present
-        from imqelm_jax import baselines  # noqa: F401
-    except ImportError:
-        pass
+    _loaded = True
+    from imqelm_jax import baselines  # noqa: F401  (registers ase-ace and adhdp)

@@ -1,6 +1,7 @@
 """Direct HDP / ADHDP (imqelm_jax/baselines/adhdp.py) against Si & Wang (2001)."""
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -160,17 +161,25 @@ def _runner(agent=None, max_failures=20, success_steps=3000, max_steps=30_000):
     return protocol.make_runner(cfg)
 
 
+@functools.lru_cache(maxsize=1)
+def _shared_runner():
+    """One compiled runner for both protocol tests (compiling is most of their time)."""
+    return _runner()
+
+
 def _keys(n, seed=0):
     return jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(seed), i))(jnp.arange(n))
 
 
 def test_determinism():
-    """Same keys, same result, also when the run sits in another batch."""
-    runner = _runner(ADHDPConfig(reinit_when_stuck=True), max_failures=3, max_steps=2048)
-    a = protocol.run_batch(runner, _keys(2))
-    b = protocol.run_batch(runner, _keys(2))
+    """Same keys, same result, also when the run sits elsewhere in the batch."""
+    runner = _shared_runner()
+    zero = jnp.asarray(0, jnp.int32)
+    a = runner.chunk(runner.init(_keys(8)), zero)
+    b = runner.chunk(runner.init(_keys(8)), zero)
     jax.tree.map(np.testing.assert_array_equal, a, b)
-    c = protocol.run_batch(runner, _keys(2)[::-1])
+    assert int(np.sum(np.asarray(a.failures))) > 0
+    c = runner.chunk(runner.init(_keys(8)[::-1]), zero)
     np.testing.assert_array_equal(np.asarray(c.trial_lengths)[::-1], a.trial_lengths)
     np.testing.assert_array_equal(np.asarray(c.agent.actor.w1)[::-1], a.agent.actor.w1)
 
@@ -178,7 +187,7 @@ def test_determinism():
 def test_learns_on_cartpole():
     """Fixed seeds, 8 runs, 20 failures, 3000-step trials: most runs reach 3000 steps; with
     the learning switched off (rates 0) trials stay at tens of steps."""
-    st = protocol.run_batch(_runner(), _keys(8))
+    st = protocol.run_batch(_shared_runner(), _keys(8))
     best = np.max(np.asarray(st.trial_lengths), axis=1)
     assert np.median(best) >= 1000, best
     assert int(np.sum(np.asarray(st.success))) >= 4
