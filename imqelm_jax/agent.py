@@ -113,7 +113,8 @@ def init(key: chex.PRNGKey, cfg: AgentConfig) -> AgentState:
             gram_a=jnp.zeros((k, k), f32),
             ptr=jnp.zeros((), jnp.int32),
         ),
-        temperature=jnp.asarray(cfg.temperature, f32),
+        temperature=jnp.asarray(
+            cfg.actor_noise if cfg.behaviour == "actor" else cfg.temperature, f32),
         pending_redraw=jnp.zeros((), bool),
     )
 
@@ -169,7 +170,37 @@ def with_q_vector(beta: chex.Array, vec: chex.Array, cfg: AgentConfig) -> chex.A
 
 def q_from_features(h_all: chex.Array, beta: chex.Array, cfg: AgentConfig) -> chex.Array:
     """Q(s, a) for every a from the cached features ``h_all`` (..., A, k)."""
-    return phi(h_all, _levels(cfg), cfg) @ q_vector(beta, cfg)
+    return _q_of(h_all, _levels(cfg), q_vector(beta, cfg), cfg)
+
+
+# phi(h, a) @ vec and friends without forming phi: the solves run over the whole buffer,
+# where materialising [h, a h] would double the memory traffic
+
+
+def _q_of(h: chex.Array, lv: chex.Array, vec: chex.Array, cfg: AgentConfig) -> chex.Array:
+    k = h.shape[-1]
+    if cfg.q_head == "value_force":
+        return h @ vec[:k] + lv * (h @ vec[k:])
+    return h @ vec
+
+
+def _xt_y(h: chex.Array, lv: chex.Array, y: chex.Array, cfg: AgentConfig) -> chex.Array:
+    """sum_i phi_i y_i for rows h (N, k), levels lv (N,), weights-included y (N,)."""
+    if cfg.q_head == "value_force":
+        return jnp.concatenate([h.T @ y, h.T @ (lv * y)])
+    return h.T @ y
+
+
+def _xt_x(h1, lv1, w, h2, lv2, cfg: AgentConfig) -> chex.Array:
+    """sum_i w_i phi(h1_i, lv1_i) phi(h2_i, lv2_i)^T, assembled from k x k blocks."""
+    hw = h1 * w[:, None]
+    if cfg.q_head == "value_force":
+        a = hw.T @ h2
+        b = hw.T @ (h2 * lv2[:, None])
+        c = (hw * lv1[:, None]).T @ h2
+        d = (hw * lv1[:, None]).T @ (h2 * lv2[:, None])
+        return jnp.block([[a, b], [c, d]])
+    return hw.T @ h2
 
 
 def q_features_all(q: elm.ELM, obs: chex.Array, cfg: AgentConfig) -> chex.Array:
@@ -197,17 +228,31 @@ def probabilities(qs: chex.Array, temperature: chex.Array) -> chex.Array:
     return jax.nn.softmax(qs / temperature)
 
 
-def act(state: AgentState, obs: chex.Array, u: chex.Array, cfg: AgentConfig):
-    """Step 3: draws an action index from p(s, .) with the uniform number ``u``.
+def _nearest_level(x: chex.Array, cfg: AgentConfig) -> chex.Array:
+    return jnp.argmin(jnp.abs(_levels(cfg) - x)).astype(jnp.int32)
 
-    Returns ``(action_index, force_level)``; the caller scales the level to newtons."""
+
+def act(state: AgentState, obs: chex.Array, u: chex.Array, cfg: AgentConfig):
+    """Step 3: chooses the action with the uniform number ``u``.
+
+    ``behaviour = "q"``: draws from p(s, .), Boltzmann over Q. ``behaviour = "actor"``: the
+    action ELM's force plus Gaussian noise of std ``actor_noise`` (the inverse normal CDF of
+    ``u``), rounded to the nearest level of A. Returns ``(action_index, force_level)``."""
+    if cfg.behaviour == "actor":
+        # state.temperature is the exploration scale: here the noise std, annealed per fall
+        noise = state.temperature * jax.scipy.special.ndtri(jnp.clip(u, 1e-6, 1 - 1e-6))
+        idx = _nearest_level(actor_level(state.actor, obs, cfg) + noise, cfg)
+        return idx, _levels(cfg)[idx]
     p = probabilities(q_values(state.q, obs, cfg), state.temperature)
     idx = jnp.minimum(jnp.sum(jnp.cumsum(p) < u), cfg.n_actions - 1).astype(jnp.int32)
     return idx, _levels(cfg)[idx]
 
 
 def act_greedy(state: AgentState, obs: chex.Array, cfg: AgentConfig) -> chex.Array:
-    """The trained controller: the greedy force level of eq. 8."""
+    """The trained controller: the greedy force level of eq. 8 (``behaviour = "q"``) or
+    the action ELM's force rounded to A (``behaviour = "actor"``)."""
+    if cfg.behaviour == "actor":
+        return _levels(cfg)[_nearest_level(actor_level(state.actor, obs, cfg), cfg)]
     return greedy_level(state.q, obs, cfg)
 
 
@@ -338,10 +383,10 @@ def on_failure(state: AgentState, active: chex.Array, cfg: AgentConfig) -> Agent
 
 
 def _exact_grams(rep: Replay, cfg: AgentConfig) -> Replay:
-    n_idx = jnp.arange(cfg.replay_size)
-    x_sa = phi(rep.h_s[n_idx, rep.action], _levels(cfg)[rep.action], cfg)
-    w = rep.valid[:, None]
-    return rep._replace(gram_q=(x_sa * w).T @ x_sa, gram_a=(rep.h_actor * w).T @ rep.h_actor)
+    h_sa = rep.h_s[jnp.arange(cfg.replay_size), rep.action]
+    lv = _levels(cfg)[rep.action]
+    return rep._replace(gram_q=_xt_x(h_sa, lv, rep.valid, h_sa, lv, cfg),
+                        gram_a=(rep.h_actor * rep.valid[:, None]).T @ rep.h_actor)
 
 
 def begin_chunk(state: AgentState, active: chex.Array, cfg: AgentConfig) -> AgentState:
@@ -399,28 +444,27 @@ def solve(state: AgentState, key: chex.PRNGKey, active: chex.Array, cfg: AgentCo
     levels = _levels(cfg)
     w = rep.valid
     n_idx = jnp.arange(cfg.replay_size)
-    x_sa = phi(rep.h_s[n_idx, rep.action], levels[rep.action], cfg)  # (N, p)
-    x_next = phi(rep.h_next, levels, cfg)  # (N, A, p)
+    h_sa = rep.h_s[n_idx, rep.action]  # (N, k)
+    lv_sa = levels[rep.action]
     not_term = 1.0 - rep.terminal.astype(jnp.float32)
     fall = cfg.gamma * motivation.fallen_value(cfg.gamma) * rep.terminal
-    eye = jnp.eye(x_sa.shape[1], dtype=x_sa.dtype)
-    xw = x_sa * w[:, None]
-    gram = rep.gram_q + cfg.ridge * eye
+    gram = rep.gram_q + cfg.ridge * jnp.eye(rep.gram_q.shape[0], dtype=rep.gram_q.dtype)
 
     def sweep(vec0, _):
-        q_sa = x_sa @ vec0
-        q_next = x_next @ vec0  # (N, A)
+        q_sa = _q_of(h_sa, lv_sa, vec0, cfg)
+        q_next = _q_of(rep.h_next, levels, vec0, cfg)  # (N, A)
         v_next = jnp.where(rep.terminal, motivation.fallen_value(cfg.gamma),
                            jnp.max(q_next, axis=1))
         _, big_r = _reward(v_next, rep.r_ex, cfg)
         if cfg.solver == "fqi":
             y = motivation.q_target(q_sa, big_r, jnp.max(q_next, axis=1), rep.terminal,
                                     cfg.gamma, cfg.kappa)
-            vec = jnp.linalg.solve(gram, xw.T @ y)
+            vec = jnp.linalg.solve(gram, _xt_y(h_sa, lv_sa, w * y, cfg))
         else:  # lstdq
-            x_greedy = x_next[n_idx, jnp.argmax(q_next, axis=1)] * not_term[:, None]
-            a_mat = gram - cfg.gamma * (xw.T @ x_greedy)
-            vec_star = jnp.linalg.solve(a_mat, xw.T @ (big_r + fall))
+            g = jnp.argmax(q_next, axis=1)
+            h_g = rep.h_next[n_idx, g] * not_term[:, None]
+            a_mat = gram - cfg.gamma * _xt_x(h_sa, lv_sa, w, h_g, levels[g], cfg)
+            vec_star = jnp.linalg.solve(a_mat, _xt_y(h_sa, lv_sa, w * (big_r + fall), cfg))
             vec = vec0 + cfg.kappa * (vec_star - vec0)
         return vec, None
 
@@ -431,12 +475,11 @@ def solve(state: AgentState, key: chex.PRNGKey, active: chex.Array, cfg: AgentCo
 
     # the greedy force of eq. 8 at the buffer's states, which the action ELM learns (and,
     # for the single head, the second output F as the force change toward it)
-    a_hat = levels[jnp.argmax(phi(rep.h_s, levels, cfg) @ vec, axis=1)]
+    a_hat = levels[jnp.argmax(_q_of(rep.h_s, levels, vec, cfg), axis=1)]
     k = rep.h_actor.shape[1]
     a_beta = jnp.linalg.solve(rep.gram_a + cfg.ridge * jnp.eye(k),
                               (rep.h_actor * w[:, None]).T @ a_hat[:, None])
     if cfg.q_head == "single":
-        h_sa = rep.h_s[n_idx, rep.action]
         f_beta = elm.solve(h_sa, (a_hat - levels[rep.action])[:, None], cfg.ridge, w)[:, 0]
         beta = beta.at[:, 1].set(jnp.where(jnp.all(jnp.isfinite(f_beta)), f_beta, beta[:, 1]))
     q = q._replace(beta=beta)

@@ -51,9 +51,12 @@ class AgentConfig:
     obs_scale: tuple[float, float, float, float] = (0.2, 1.0, 1.0, 1.0)
     # --- action set A and the selection probability p(s, a) ---
     force_levels: tuple[float, ...] = (-1.0, 1.0)  # fractions of the env's max force
+    # who acts: "q" Boltzmann over Q (p(s, a)), "actor" the action ELM plus noise
+    behaviour: str = "q"
+    actor_noise: float = 0.3  # std of the noise on the action ELM's force level
     temperature: float = 0.05  # Boltzmann temperature of p(s, a)
-    temperature_decay: float = 1.0  # multiplied in after each failure
-    min_temperature: float = 1e-3
+    temperature_decay: float = 1.0  # multiplies the temperature / actor noise after each fall
+    min_temperature: float = 1e-3  # floor of the temperature / actor noise
     # --- how the evaluation ELM's output weights are solved (the paper does not say) ---
     solver: str = "fqi"
     solve_every: int = 64  # steps between closed-form solves (batch solvers)
@@ -154,6 +157,8 @@ def validate_agent(a: AgentConfig, prefix: str = "agent.") -> AgentConfig:
     _check_number(p + "min_temperature", a.min_temperature, 0.0, 1e3, lo_open=True)
     _check_choice(p + "solver", a.solver, SOLVERS)
     _check_choice(p + "q_head", a.q_head, Q_HEADS)
+    _check_choice(p + "behaviour", a.behaviour, ("q", "actor"))
+    _check_number(p + "actor_noise", a.actor_noise, 0.0, 10.0)
     _check_number(p + "action_input_gain", a.action_input_gain, 0.0, 100.0)
     _check_int(p + "solve_every", a.solve_every, 1, 1_000_000)
     _check_int(p + "solver_iters", a.solver_iters, 1, 1000)
