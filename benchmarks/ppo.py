@@ -1,6 +1,6 @@
 """Brax PPO on the robot: a deep-RL baseline for the paper's 15000-step balance test.
 
-    python -m benchmarks.ppo                       # 3 seeds, default size (a few minutes, 2 cores)
+    python -m benchmarks.ppo                       # 5 seeds, default size (about 2 min, 2 cores)
     python -m benchmarks.ppo --seeds 8 --timesteps 2000000 --json results/ppo.json
     python -m benchmarks.ppo --env cartpole        # the cart-pole instead
 
@@ -53,8 +53,8 @@ DEFAULT_PPO = dict(
 )
 DEFAULT_NETWORK = dict(policy_hidden_layer_sizes=(32, 32), value_hidden_layer_sizes=(64, 64))
 DEFAULT_TIMESTEPS = 500_000
-DEFAULT_SEEDS = 3
-DEFAULT_CHECKPOINTS = 10
+DEFAULT_SEEDS = 5
+DEFAULT_CHECKPOINTS = 20
 
 
 class _Solved(Exception):

@@ -20,8 +20,9 @@ Functions (params is a ``twip.TWIPParams``; its numbers must be concrete, not tr
   ``make_model(params)`` -> ``mjx.Model``.
 * ``to_qpos_qvel(y, params)`` / ``from_data(data)``: analytic flat state
   ``[theta, theta_dot, x, x_dot, phi, phi_dot]`` <-> MJX ``qpos``/``qvel``.
-* ``init_data(model, y, params)``, ``step(model, data, torques_lr, substeps)`` (one sampling
-  step ``params.dt`` with the torques held), ``rollout(model, y0, torques_seq, params)``.
+* ``step(model, data, torques_lr, substeps)``: one sampling step ``params.dt`` under MJX with
+  the torques held; ``rollout_mujoco(mj_model, y0, torques_seq, params)``: a trajectory with
+  MuJoCo's C engine (float64).
 * ``MJXTWIPEnv``: the same model as a Brax env (registered by ``envs.brax_envs`` as
   ``imqelm_twip_mjx``), with the observation, action scaling, ``done`` and reward of
   ``envs.brax_envs.TWIPBraxEnv``; ``pipeline_state`` is the ``mjx.Data``.
@@ -132,36 +133,17 @@ def from_data(data) -> jax.Array:
     return jnp.stack([q[QPITCH], v[QPITCH], q[QX], v[QX], zero, zero]).astype(_F32)
 
 
-def init_data(model, y: jax.Array, params: twip.TWIPParams):
-    """``mjx.Data`` at analytic state ``y`` (forward kinematics done)."""
-    qpos, qvel = to_qpos_qvel(y, params)
-    data = mjx.make_data(model).replace(qpos=qpos, qvel=qvel)
-    return mjx.forward(model, data)
-
-
 def step(model, data, torques_lr: jax.Array, substeps: int):
     """One sampling step: ``substeps`` MJX steps with ctrl = ``[M_l, M_r]`` (N m) held."""
     data = data.replace(ctrl=jnp.asarray(torques_lr, _F32))
     return jax.lax.fori_loop(0, substeps, lambda _, d: mjx.step(model, d), data)
 
 
-def rollout(model, y0: jax.Array, torques_seq: jax.Array, params: twip.TWIPParams):
-    """States after each of the ``len(torques_seq)`` sampling steps, ``(n, 6)`` float32.
-
-    ``torques_seq`` is ``(n, 2)`` ``[M_l, M_r]``; MuJoCo clamps each to the actuators'
-    ``ctrlrange`` (``+-max_force R / 2``), as ``twip.step_torques`` clips them.
-    """
-    n_sub = substeps_for(model, params)
-
-    def body(d, tau):
-        d = step(model, d, tau, n_sub)
-        return d, from_data(d)
-
-    return jax.lax.scan(body, init_data(model, y0, params), torques_seq)[1]
-
-
 def rollout_mujoco(mj_model: mujoco.MjModel, y0, torques_seq, params: twip.TWIPParams):
-    """Like :func:`rollout` with MuJoCo's C engine (float64, no JAX), ``(n, 6)`` float64."""
+    """States after each of the ``len(torques_seq)`` sampling steps with MuJoCo's C engine
+    (float64, no JAX), ``(n, 6)`` float64 (yaw columns 0). ``torques_seq`` is ``(n, 2)``
+    ``[M_l, M_r]`` (N m), held over each step; MuJoCo clamps them to the actuators'
+    ``ctrlrange`` (``+-max_force R / 2``), as ``twip.step_torques`` clips them."""
     import numpy as np
 
     d = mujoco.MjData(mj_model)
@@ -257,5 +239,5 @@ class MJXTWIPEnv(Env):
         return float(self.params.dt)
 
 
-__all__ = ["ASSET", "MJXTWIPEnv", "from_data", "init_data", "load_mj_model", "make_model",
-           "rollout", "rollout_mujoco", "step", "substeps_for", "to_qpos_qvel"]
+__all__ = ["ASSET", "MJXTWIPEnv", "from_data", "load_mj_model", "make_model", "rollout_mujoco",
+           "step", "substeps_for", "to_qpos_qvel"]

@@ -20,13 +20,15 @@ P = twip.default_params()
 
 #: compare until the analytic body has tilted past this (rad, 57 degrees)
 THETA_FAR = 1.0
-#: trajectory tolerances (docs/mjx_check.md): same-model discrepancy is below 7e-5 rad and 2e-6 m
-#: (MJX, float32) or 4e-5 rad and 2e-6 m (MuJoCo C, float64); a 1 % error in J_theta, L, m, m_w,
-#: f_m or g, or a missing rotor inertia, gives 4e-4 to 5e-2 rad
+#: trajectory tolerances (docs/mjx_check.md): the largest discrepancy measured on these cases is
+#: 3.9e-5 rad and 1.6e-6 m (MuJoCo C engine, the frictionless robot; MJX: 1.1e-5 rad, 6.3e-7 m),
+#: 7 and 12 times below; a 1 % error in one of J_theta, L, m, m_w, J_w, f_m, g, R, or no rotor
+#: inertia, gives 3.8e-4 to 5.9e-2 rad on the same cases
 TOL_THETA = 3e-4  # rad
 TOL_X = 2e-5  # m
-#: relative tolerance of the exact constrained accelerations (analytic model is float32)
-TOL_ACC = 1e-4
+#: relative tolerance of the exact constrained accelerations (measured: 1.4e-6; the analytic
+#: model computes in float32)
+TOL_ACC = 2e-5
 
 VARIANTS = {
     "default": P,
@@ -196,8 +198,8 @@ def test_constrained_accelerations_match_analytic(variant):
         scale = 1.0 + np.abs(dy[[1, 3]]).max()
         np.testing.assert_allclose(qacc[1], dy[1], atol=TOL_ACC * scale)
         np.testing.assert_allclose(qacc[0], dy[3], atol=TOL_ACC * scale)
-        # the soft constraint MuJoCo actually integrates is close as well
-        np.testing.assert_allclose(d.qacc[[1, 0]], dy[[1, 3]], atol=5e-3 * scale)
+        # the soft constraint MuJoCo actually integrates is close as well (measured: 3.4e-3)
+        np.testing.assert_allclose(d.qacc[[1, 0]], dy[[1, 3]], atol=1e-2 * scale)
 
 
 # --- trajectories: MuJoCo C engine, several robots ---------------------------------------------
@@ -266,13 +268,16 @@ def test_mujoco_closed_loop_matches_analytic(variant):
 
 
 def test_mjx_env_matches_analytic_and_auto_resets():
-    """``imqelm_twip_mjx`` from ``brax.envs.create`` (Episode, Vmap and AutoReset wrappers),
-    batched, follows the analytic model from the same initial states: envs 0-7 under open-loop
-    force sequences until the body tilts past THETA_FAR (its fall threshold here), when the
-    auto-reset must restore the initial state; envs 8-9 under a balancing feedback throughout."""
-    n_envs, n_open, n_steps = 10, 8, 150
+    """``imqelm_twip_mjx`` from ``brax.envs.create`` (Episode and AutoReset wrappers), under
+    jit, follows the analytic model from the same initial states: runs 0-7 under open-loop force
+    sequences until the body tilts past THETA_FAR (its fall threshold here), when the
+    auto-reset must restore the initial state; runs 8-9 under a balancing feedback throughout.
+
+    The runs are unbatched, one compiled function called 10 times: compiling a vmapped
+    ``mjx.step`` takes three times as long on CPU (test_brax_envs.py covers batching)."""
+    n_runs, n_open, n_steps = 10, 8, 150
     env = brax.envs.create(
-        be.TWIP_MJX_NAME, episode_length=1000, auto_reset=True, batch_size=n_envs,
+        be.TWIP_MJX_NAME, episode_length=1000, auto_reset=True, batch_size=None,
         theta_threshold=THETA_FAR, x_threshold=10.0,
         init_theta=0.1, init_theta_dot=0.5, init_x=0.5, init_x_dot=0.3,
     )
@@ -282,51 +287,50 @@ def test_mjx_env_matches_analytic_and_auto_resets():
     p = u.params
     k = _lqr_gain(p)
     rng = np.random.default_rng(3)
-    open_loop = np.repeat(rng.uniform(-1, 1, (n_envs, n_steps // 5, 1)), 5, axis=1)
+    open_loop = np.repeat(rng.uniform(-1, 1, (n_runs, n_steps // 5, 1)), 5, axis=1)
     open_loop[0] = 0.0
     open_loop[1] = 1.0
     open_loop[n_open:] = 0.0
-    gate = (np.arange(n_envs) >= n_open).astype(np.float32)[:, None]  # 1: feedback
     k_action = jnp.asarray(k / float(p.max_force), jnp.float32)
 
     @jax.jit
-    def run(key, open_loop):
+    def run(key, open_loop, gate):
         s0 = env.reset(key)
 
         def body(s, a_open):
-            a = jnp.clip(a_open + gate * (s.obs @ k_action)[:, None], -1.0, 1.0)
+            a = jnp.clip(a_open + gate * (s.obs @ k_action), -1.0, 1.0)
             s = env.step(s, a)
             return s, (s.obs, s.done, s.info["steps"], a)
 
-        _, traj = jax.lax.scan(body, s0, jnp.swapaxes(open_loop, 0, 1))
-        return s0, traj
-
-    with jax.default_matmul_precision("float32"):
-        s0, traj = run(jax.random.PRNGKey(7), jnp.asarray(open_loop, jnp.float32))
-    obs, done, steps, acts = (np.swapaxes(np.asarray(v), 0, 1) for v in traj)
-    y0 = np.asarray(jax.vmap(mjx_twip.from_data)(s0.pipeline_state))
-    np.testing.assert_allclose(y0[:, :4], np.asarray(s0.obs), rtol=1e-6)
+        return s0, jax.lax.scan(body, s0, open_loop)[1]
 
     n_reset = 0
-    for i in range(n_envs):
+    keys = jax.random.split(jax.random.PRNGKey(7), n_runs)
+    for i in range(n_runs):
+        gate = jnp.float32(i >= n_open)  # 1: feedback
+        with jax.default_matmul_precision("float32"):
+            s0, traj = run(keys[i], jnp.asarray(open_loop[i], jnp.float32), gate)
+        obs, done, steps, acts = (np.asarray(v) for v in traj)
+        y0 = np.asarray(mjx_twip.from_data(s0.pipeline_state))
+        np.testing.assert_allclose(y0[:4], np.asarray(s0.obs), rtol=1e-6)
         if i < n_open:  # the same force sequence, open loop
-            torques = np.repeat(acts[i] * float(p.max_force) * p.R / 2, 2, axis=1)
-            a = _analytic_rollout(y0[i], torques, p)
+            torques = np.repeat(acts * float(p.max_force) * p.R / 2, 2, axis=1)
+            a = _analytic_rollout(y0, torques, p)
         else:  # the same feedback law
-            a = np.asarray(_analytic_closed_loop(jnp.asarray(y0[i], jnp.float32),
+            a = np.asarray(_analytic_closed_loop(jnp.asarray(y0, jnp.float32),
                                                  jnp.asarray(k, jnp.float32), p, n_steps))
         n = _until_far(a)
         assert n >= 10
-        np.testing.assert_array_less(np.abs(a[:n, 0] - obs[i, :n, 0]), TOL_THETA)
-        np.testing.assert_array_less(np.abs(a[:n, 2] - obs[i, :n, 2]), TOL_X)
-        assert not done[i, :n].any()
+        np.testing.assert_array_less(np.abs(a[:n, 0] - obs[:n, 0]), TOL_THETA)
+        np.testing.assert_array_less(np.abs(a[:n, 2] - obs[:n, 2]), TOL_X)
+        assert not done[:n].any()
         if i >= n_open:
             assert n == n_steps and np.abs(a[-1, 0]) < 0.02  # balanced throughout
         else:
             assert n < n_steps
             # done on the step the body passes THETA_FAR, and the initial state is back
-            assert done[i, n] == 1.0
-            np.testing.assert_allclose(obs[i, n], y0[i, :4], rtol=1e-6, atol=1e-7)
-            assert steps[i, n] == n + 1  # EpisodeWrapper's count; zeroed on the next step
+            assert done[n] == 1.0
+            np.testing.assert_allclose(obs[n], y0[:4], rtol=1e-6, atol=1e-7)
+            assert steps[n] == n + 1  # EpisodeWrapper's count; zeroed on the next step
             n_reset += 1
     assert n_reset == n_open
