@@ -93,6 +93,8 @@ def dynamics(y: np.ndarray, u: np.ndarray, p: Params) -> np.ndarray:
     """dy/dt for ``y = [theta, theta_dot, x, x_dot, phi, phi_dot]``, ``u = [M_l, M_r]``."""
     th, thd, xd, phd = y[0], y[1], y[3], y[5]
     tau_l, tau_r = u[0], u[1]
+    if not math.isfinite(th):  # a blown-up state stays non-finite (math.cos would raise)
+        return np.full(6, np.nan)
     c, s = math.cos(th), math.sin(th)
     jm = p.n**2 * p.J_m
     m_xx = p.m + 2 * p.m_w + 2 * (p.J_w + jm) / p.R**2
@@ -133,7 +135,8 @@ def env_step(y: np.ndarray, force: float, p: Params):
     a non-finite result keeps the previous state and ends the trial (as envs/base.py)."""
     force = min(max(force, -p.max_force), p.max_force)
     tau = force * p.R / 2
-    y1 = integrate(y, np.array([tau, tau]), p)
+    with np.errstate(over="ignore", invalid="ignore"):  # a blow-up is handled below
+        y1 = integrate(y, np.array([tau, tau]), p)
     nonfinite = not np.all(np.isfinite(y1))
     if nonfinite:
         y1 = y
@@ -194,14 +197,19 @@ class Agent:
     """IM-Q-ELM with the ``fqi`` solver and the ``value_force`` head, for one run."""
 
     def __init__(self, cfg: AgentConfig, hidden: Hidden):
-        if cfg.solver != "fqi" or cfg.q_head != "value_force" or cfg.redraw_on_failure:
+        if (cfg.solver != "fqi" or cfg.q_head != "value_force" or cfg.redraw_on_failure
+                or getattr(cfg, "behaviour", "q") != "q"):
             raise NotImplementedError("the NumPy reference implements solver='fqi', "
-                                      "q_head='value_force' and redraw_on_failure=False")
+                                      "q_head='value_force', behaviour='q' and "
+                                      "redraw_on_failure=False")
         self.cfg = cfg
         self.hidden = Hidden(*(np.asarray(a, np.float64) for a in hidden))
         self.levels = np.asarray(cfg.force_levels, np.float64)
         self.scale = np.asarray(cfg.obs_scale, np.float64)
         self.k = cfg.n_hidden + 1
+        # the force enters the evaluation ELM as gain * level (AgentConfig.action_input_gain
+        # where the config has it; 1 before that knob existed)
+        self.action_gain = float(getattr(cfg, "action_input_gain", 1.0))
         self.vec = np.zeros(2 * self.k)  # Q's output weights [beta[:, 0], beta[:, 1]]
         self.actor_beta = np.zeros(self.k)
         self.temperature = cfg.temperature
@@ -220,7 +228,7 @@ class Agent:
         """``[g([s, a] W + b), 1]`` for every force level a, shape ``(n_actions, k)``."""
         s = obs / self.scale
         z = s @ self.hidden.w_q[:4] + self.hidden.b_q  # the state's part, shared by all a
-        z = z[None, :] + self.levels[:, None] * self.hidden.w_q[4][None, :]
+        z = z[None, :] + (self.action_gain * self.levels)[:, None] * self.hidden.w_q[4][None, :]
         h = activate(z, self.cfg.activation)
         return np.concatenate([h, np.ones((len(self.levels), 1))], axis=1)
 
@@ -233,19 +241,22 @@ class Agent:
         return np.concatenate([h, level[..., None] * h], axis=-1)
 
     # step 3: the action
-    def act(self, obs: np.ndarray, u: float) -> int:
-        q = self.phi(self.q_features_all(obs), self.levels) @ self.vec
+    def act(self, obs: np.ndarray, u: float, h_all: np.ndarray | None = None) -> int:
+        """Draws an action index from the Boltzmann probabilities with the uniform ``u``
+        (inverse CDF); ``h_all``: ``q_features_all(obs)`` if already computed."""
+        h_all = self.q_features_all(obs) if h_all is None else h_all
+        q = self.phi(h_all, self.levels) @ self.vec
         e = np.exp((q - q.max()) / self.temperature)
         cdf = np.cumsum(e / e.sum())
         return min(int(np.sum(cdf < u)), len(self.levels) - 1)
 
     # steps 4 to 6: the transition goes into the replay buffer
-    def observe(self, obs, action, r_ex, next_obs, terminal) -> None:
+    def observe(self, obs, action, r_ex, next_obs, terminal, h_all=None) -> None:
         i = self.count % self.cfg.replay_size
         self.action[i] = action
         self.r_ex[i] = r_ex
         self.terminal[i] = terminal
-        self.h_s[i] = self.q_features_all(obs)
+        self.h_s[i] = self.q_features_all(obs) if h_all is None else h_all
         self.h_next[i] = self.q_features_all(next_obs)
         self.h_actor[i] = self.actor_features(obs)
         self.count += 1
@@ -335,9 +346,10 @@ def run(
     while t < n_steps and not done:
         obs = y[:4].copy()
         u = uniforms[t] if uniforms is not None else rng.random()
-        idx = agent.act(obs, u)
+        h_all = agent.q_features_all(obs)  # used by the draw and stored in the buffer
+        idx = agent.act(obs, u, h_all)
         y_next, r_ex, fell, nonfinite = env_step(y, agent.levels[idx] * params.max_force, params)
-        agent.observe(obs, idx, r_ex, y_next[:4], fell)
+        agent.observe(obs, idx, r_ex, y_next[:4], fell, h_all)
         if record:
             obs_log.append(obs)
             act_log.append(idx)

@@ -39,6 +39,8 @@ VARIANTS: dict[str, tuple[str, dict, dict]] = {
     "three-forces": ("action set {-1, 0, +1} x max force", {"agent.force_levels": "-1,0,1"}, {}),
     "five-forces": ("action set {-1, -0.5, 0, 0.5, 1}, tau 0.01",
                     {"agent.force_levels": "-1,-0.5,0,0.5,1", "agent.temperature": 0.01}, {}),
+    "actor-acts": ("the action ELM acts (its force + noise 0.6), not Boltzmann over Q",
+                   {"agent.behaviour": "actor", "agent.actor_noise": 0.6}, {}),
     "hidden-32": ("32 hidden units per ELM (outside the paper's structure)",
                   {"agent.n_hidden": 32}, {}),
     "gamma-0.95": ("gamma 0.95 (outside the paper's structure)", {"agent.gamma": 0.95}, {}),
@@ -119,8 +121,16 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="results/study")
     ap.add_argument("--doc", default="docs/learning.md")
     ap.add_argument("--list", action="store_true")
+    ap.add_argument("--render", metavar="STUDY_JSON",
+                    help="only rewrite --doc from a (possibly partial) study.json")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
+    if args.render:
+        import json
+
+        d = json.loads(Path(args.render).read_text())
+        Path(args.doc).write_text(markdown(d["variants"], d["n_seeds"], d["env"]))
+        return 0
     if args.list:
         for k, (d, o, _) in VARIANTS.items():
             print(f"{k:18s} {d}  {o}")

@@ -37,6 +37,11 @@ class UsageError(Exception):
     pass
 
 
+#: Brax PPO is not a protocol algorithm (it trains from many parallel envs, not one robot);
+#: it runs through benchmarks.ppo and reports env steps and wall time to a 15000-step policy
+PPO = "brax-ppo"
+
+
 def parse_args(argv):
     from imqelm_jax.config import PRESETS, algo_names
 
@@ -55,6 +60,8 @@ def parse_args(argv):
                     help="override an environment parameter, e.g. max_force=3.0")
     ap.add_argument("--seed", default="0", help="base PRNG seed; run i uses fold_in(seed, i)")
     ap.add_argument("--out", default="results", help="output folder for results.json")
+    ap.add_argument("--ppo-seeds", default="8",
+                    help="seeds for brax-ppo (trained one at a time; part of --algos all)")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
     return ap.parse_args(argv)
 
@@ -96,10 +103,14 @@ def build_configs(args):
         except ValueError:
             raise UsageError(f"--env-set {k.strip()} must be a number, got {v!r}") from None
     base = replace(base, env_overrides=tuple(env_over))
-    algos = (list(C.algo_names()) if args.algos == "all"
+    algos = (list(C.algo_names()) + [PPO] if args.algos == "all"
              else [a.strip() for a in args.algos.split(",")])
     if not algos or any(not a for a in algos):
         raise UsageError("--algos must name at least one algorithm")
+    args.run_ppo = PPO in algos
+    if args.run_ppo:
+        _positive_int("--ppo-seeds", args.ppo_seeds, 1, 1000)
+        algos = [a for a in algos if a != PPO]
     cfgs, used = {}, set()
     for a in algos:
         cfg = C.for_algo(base, a)
@@ -139,9 +150,8 @@ def run_algo(cfg, n_runs: int, seed: int, progress: bool = True):
 
     t0 = time.perf_counter()
     state = runner.init(keys)
-    chunk = runner.chunk.lower(state, jnp.asarray(0, jnp.int32)).compile()
+    runner.compile_for(state)  # the full-size chunk; compacted sizes compile on demand
     compile_s = time.perf_counter() - t0
-    runner = runner._replace(chunk=chunk)
 
     bar = None
     if progress:
@@ -185,6 +195,11 @@ def format_table(results: dict, n_runs: int, env: str) -> str:
             "balance s", "steps med", "wall s", "agent-steps/s"]
     rows = []
     for name, r in results.items():
+        if name == PPO:
+            rows.append([name, str(r["test_steps"]), f"{100 * r['success_rate']:.1f} %", "-",
+                         "-", "-", "-", f"{_num(r['env_steps_to_success_median'], 0)} env",
+                         f"{r['wall_s']:.1f}", "-"])
+            continue
         ci = r["success_rate_ci95"]
         fm = r["failures_mean_ci95"]
         rows.append([
@@ -237,6 +252,31 @@ def write_json(path: Path, obj) -> None:
     os.replace(tmp, path)
 
 
+def save_runs(path: Path, state, per_run: dict) -> None:
+    """Per-run arrays, the figure traces and the trained ELMs of every run (for figures and
+    controller export): ``train_trace`` / ``trial_trace`` with channels
+    ``protocol.TRAIN_TRACE`` / ``TRIAL_TRACE``, and ``q_*`` / ``actor_*`` ELM arrays when
+    the algorithm has them. Written atomically."""
+    import jax
+
+    from imqelm_jax import protocol
+
+    s = jax.device_get(state)
+    arrays = {k: np.asarray(v) for k, v in per_run.items()}
+    arrays["train_trace"] = np.asarray(s.train_trace)
+    arrays["trial_trace"] = np.asarray(s.trial_trace)
+    arrays["train_trace_channels"] = np.asarray(protocol.TRAIN_TRACE)
+    arrays["trial_trace_channels"] = np.asarray(protocol.TRIAL_TRACE)
+    for net in ("q", "actor"):
+        elm_ = getattr(s.agent, net, None)
+        if elm_ is not None and hasattr(elm_, "beta"):
+            for f in ("w", "b", "beta"):
+                arrays[f"{net}_{f}"] = np.asarray(getattr(elm_, f))
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez_compressed(tmp, **arrays)
+    os.replace(tmp, path)
+
+
 def main(argv=None) -> int:
     from imqelm_jax import config as C
     from imqelm_jax import stats
@@ -271,7 +311,8 @@ def main(argv=None) -> int:
     }
     per_runs = {}
     for name, cfg in cfgs.items():
-        summary, per_run, _ = run_algo(cfg, n_runs, int(args.seed), progress=not args.quiet)
+        summary, per_run, state = run_algo(cfg, n_runs, int(args.seed), progress=not args.quiet)
+        save_runs(out / f"runs_{name}.npz", state, per_run)
         summary["attempt_steps"] = cfg.protocol.success_steps
         summary["max_failures"] = cfg.protocol.max_failures
         per_runs[name] = per_run
@@ -285,6 +326,13 @@ def main(argv=None) -> int:
                 np.where(b["success"], b["failures"], cap))
         write_json(out / "results.json", doc)
 
+    if args.run_ppo:
+        from benchmarks.ppo import run_ppo
+
+        r = run_ppo(seeds=int(args.ppo_seeds), env=first.env, verbose=not args.quiet)
+        doc["algorithms"][PPO] = r
+        write_json(out / "results.json", doc)
+
     table = format_table({k: {kk: vv for kk, vv in v.items() if kk != "per_run"}
                           for k, v in doc["algorithms"].items()}, n_runs, first.env)
     print(table)
@@ -296,7 +344,7 @@ def main(argv=None) -> int:
               f"{v['failures_median_diff_ci95'][1]:+.1f}] (unsuccessful runs censored at "
               f"the budget); McNemar p = {v['mcnemar_p']:.3g}")
     for name, r in doc["algorithms"].items():
-        if r["nonfinite_failures"]:
+        if r.get("nonfinite_failures"):
             print(f"warning: {name}: {r['nonfinite_failures']} falls came from a NaN/inf state "
                   f"in {r['runs_with_nonfinite']} runs", file=sys.stderr)
     (out / "table.txt").write_text(table + "\n")

@@ -196,8 +196,16 @@ def _chunk(rs: RunState, chunk_index: chex.Array, cfg: Config, params) -> RunSta
 
 class Runner(NamedTuple):
     init: Any  # keys (B,) -> batched RunState
-    chunk: Any  # (batched RunState, chunk_index) -> batched RunState
+    chunk: Any  # (batched RunState, chunk_index) -> batched RunState (jitted)
     cfg: Config
+    compiled: dict  # batch size -> ahead-of-time compiled chunk
+
+    def compile_for(self, state: RunState):
+        """The chunk compiled for this batch size (compiled once per size)."""
+        b = int(state.done.shape[0])
+        if b not in self.compiled:
+            self.compiled[b] = self.chunk.lower(state, jnp.asarray(0, jnp.int32)).compile()
+        return self.compiled[b]
 
 
 def make_runner(cfg: Config, params=None) -> Runner:
@@ -211,7 +219,15 @@ def make_runner(cfg: Config, params=None) -> Runner:
     init = jax.jit(jax.vmap(lambda k: init_run(k, cfg, params)))
     chunk = jax.jit(jax.vmap(lambda rs, i: _chunk(rs, i, cfg, params), in_axes=(0, None)),
                     donate_argnums=0)
-    return Runner(init=init, chunk=chunk, cfg=cfg)
+    return Runner(init=init, chunk=chunk, cfg=cfg, compiled={})
+
+
+def _take(tree, idx):
+    return jax.tree.map(lambda x: x[idx], tree)
+
+
+def _put(tree, idx, sub):
+    return jax.tree.map(lambda x, y: x.at[idx].set(y), tree, sub)
 
 
 def run_batch(
@@ -220,20 +236,48 @@ def run_batch(
     state: RunState | None = None,
     start_chunk: int = 0,
     on_chunk=None,
+    compact: bool = True,
+    min_batch: int = 16,
 ) -> RunState:
     """Advances all runs until every one is done. ``on_chunk(state, next_chunk)`` is called
-    after each chunk (progress bars, checkpoints); resuming passes its ``state`` and
-    ``start_chunk`` back in."""
+    after each chunk with the whole batch (progress bars, checkpoints); resuming passes its
+    ``state`` and ``start_chunk`` back in.
+
+    With ``compact``, once at most a quarter of the runs in the working batch are still
+    active, the active runs move to a batch a quarter the size (padded with finished runs,
+    which are masked), so a long tail of slow runs does not pay for the finished ones.
+    A run's result does not depend on the batch it is in, so this changes no result."""
     state = runner.init(keys) if state is None else state
     i = start_chunk
     p = runner.cfg.protocol
     max_chunks = -(-p.max_steps // p.chunk_steps)
-    while i < max_chunks and not bool(jnp.all(state.done)):
-        state = runner.chunk(state, jnp.asarray(i, jnp.int32))
+    # `full` holds every run once the working batch `cur` has shrunk (rows `idx` of `full`
+    # are in `cur`); until then `cur` is the whole batch. The chunk donates `cur`'s buffers,
+    # so `full` never aliases it.
+    full = None
+    idx = np.arange(state.done.shape[0])
+    cur = state
+
+    def merged():
+        return cur if full is None else _put(full, idx, cur)
+
+    while i < max_chunks:
+        done = np.asarray(cur.done)
+        if done.all():
+            break
+        if compact and idx.size >= 4 * min_batch and (~done).sum() <= idx.size // 4:
+            full = merged()
+            active = idx[~done]
+            size = max(min_batch, idx.size // 4)
+            while size // 4 >= max(min_batch, active.size):
+                size //= 4
+            idx = np.concatenate([active, idx[done][: size - active.size]])
+            cur = _take(full, idx)
+        cur = runner.compile_for(cur)(cur, jnp.asarray(i, jnp.int32))
         i += 1
         if on_chunk is not None:
-            on_chunk(state, i)
-    return state
+            on_chunk(merged(), i)
+    return merged()
 
 
 def summarize_runs(state: RunState, cfg: Config, dt: float) -> dict[str, np.ndarray]:

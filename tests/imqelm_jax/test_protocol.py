@@ -69,3 +69,19 @@ def test_learning_regression():
     first = np.nanmean(tl[:, :5])
     last = np.nanmean(tl[:, 30:41])
     assert last > 2 * first, (first, last)
+
+
+def test_compaction_of_finished_runs_changes_no_result(small_cfg):
+    # runs that end at different times, so that the working batch shrinks
+    small_cfg = replace(small_cfg, protocol=replace(small_cfg.protocol, max_failures=60))
+    runner = P.make_runner(small_cfg)
+    keys = _keys(list(range(8)))
+    plain = P.summarize_runs(P.run_batch(runner, keys, compact=False), small_cfg, 0.01)
+    seen = []
+    packed = P.run_batch(runner, keys, compact=True, min_batch=1,
+                         on_chunk=lambda st, i: seen.append(int(st.done.shape[0])))
+    packed = P.summarize_runs(packed, small_cfg, 0.01)
+    assert set(seen) == {8}  # the callback always sees the whole batch
+    assert len(runner.compiled) > 1  # the working batch did shrink
+    for k in ("failures", "steps", "trial_lengths", "success", "balance_time_s"):
+        np.testing.assert_array_equal(plain[k], packed[k])

@@ -1,0 +1,418 @@
+"""Export one run's trained controller from a sweep's results (``benchmarks.sweep``) to a
+framework-free, versioned format (``docs/export.md``)::
+
+    python -m imqelm_jax.export --from results --algo im-q-elm --out export/
+    python -m imqelm_jax.export --from results --algo q-elm --run 3 --out export/ --force
+
+Writes into ``--out`` (a new folder; an existing one only with ``--force``):
+
+* ``controller.json``: format name and version, the observation order and units, every
+  number the policy needs (obs_scale, force_levels, max_force in N, action_input_gain,
+  q_head, activation, the evaluation and action ELM arrays as lists), the robot's
+  parameters (incl. dt) and provenance (algorithm, run index, seed, success);
+* ``controller.npz``: the same ELM arrays, exactly;
+* ``controller.h``: a C header with the weights as ``static const float`` arrays and
+  ``float imqelm_force(const float obs[4])`` returning newtons.
+
+The run defaults to the first successful one; a run that never balanced is refused unless
+``--allow-unsuccessful``. Every error is one line naming the file and the problem, exit 2.
+``imqelm_jax.numpy_controller`` loads the result without JAX.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import zipfile
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+
+from imqelm_jax.numpy_controller import FORMAT, FORMAT_VERSION, OBS_NAMES, OBS_UNITS
+
+#: the per-run arrays an export needs from ``runs_<algo>.npz``
+NEEDED = ("success", "failures", "steps", "q_w", "q_b", "q_beta",
+          "actor_w", "actor_b", "actor_beta")
+ELM_ARRAYS = ("q_w", "q_b", "q_beta", "actor_w", "actor_b", "actor_beta")
+#: the agent config fields the policy needs
+AGENT_FIELDS = ("obs_scale", "force_levels", "action_input_gain", "q_head", "activation",
+                "behaviour", "n_hidden")
+
+
+class ExportError(Exception):
+    """A problem with the inputs or the output folder; the message names the file."""
+
+
+# ------------------------------------------------------------------ reading a sweep
+
+
+def load_results(results_dir) -> dict:
+    """``results.json`` of a sweep, checked to be one."""
+    path = Path(results_dir) / "results.json"
+    if not Path(results_dir).is_dir():
+        raise ExportError(f"{results_dir}: no such results folder")
+    if not path.is_file():
+        raise ExportError(f"{path}: missing (run `python -m benchmarks.sweep --out "
+                          f"{results_dir}` first)")
+    try:
+        doc = json.loads(path.read_text())
+    except UnicodeDecodeError:
+        raise ExportError(f"{path}: not a text file") from None
+    except json.JSONDecodeError as e:
+        raise ExportError(f"{path}: not valid JSON (truncated or corrupt? {e.msg} at line "
+                          f"{e.lineno})") from None
+    missing = [k for k in ("configs", "env_params", "algorithms") if
+               not isinstance(doc, dict) or not isinstance(doc.get(k), dict)]
+    if missing:
+        raise ExportError(f"{path}: not a benchmarks.sweep results file (no "
+                          f"{', '.join(repr(m) for m in missing)})")
+    return doc
+
+
+def load_runs(results_dir, algo: str) -> dict[str, np.ndarray]:
+    """The per-run arrays of ``runs_<algo>.npz``, checked for the fields and shapes an
+    export needs."""
+    path = Path(results_dir) / f"runs_{algo}.npz"
+    if not path.is_file():
+        have = sorted(p.name for p in Path(results_dir).glob("runs_*.npz"))
+        raise ExportError(f"{path}: missing (present: {', '.join(have) or 'none'})")
+    try:
+        with np.load(path, allow_pickle=False) as d:
+            runs = {k: np.asarray(d[k]) for k in d.files}
+    except (zipfile.BadZipFile, EOFError, OSError, ValueError, KeyError) as e:
+        raise ExportError(f"{path}: not a readable .npz (truncated or corrupt? "
+                          f"{type(e).__name__}: {e})") from None
+    missing = [k for k in NEEDED if k not in runs]
+    if missing:
+        extra = (" (this algorithm has no IM-Q-ELM networks; only im-q-elm and q-elm "
+                 "runs can be exported)" if "q_w" in missing and "success" in runs else "")
+        raise ExportError(f"{path}: not a runs file of IM-Q-ELM: missing arrays "
+                          f"{', '.join(missing)}{extra}")
+    n = runs["success"].shape[0] if runs["success"].ndim == 1 else -1
+    if n < 1 or any(runs[k].shape[:1] != (n,) for k in NEEDED):
+        raise ExportError(f"{path}: arrays disagree on the number of runs "
+                          + ", ".join(f"{k}{runs[k].shape}" for k in NEEDED))
+    nh = runs["q_b"].shape[-1]
+    shapes = {"q_w": (n, 5, nh), "q_b": (n, nh), "q_beta": (n, nh + 1, 2),
+              "actor_w": (n, 4, runs["actor_b"].shape[-1]),
+              "actor_beta": (n, runs["actor_b"].shape[-1] + 1, 1)}
+    for k, s in shapes.items():
+        if runs[k].shape != s:
+            raise ExportError(f"{path}: {k} has shape {runs[k].shape}, expected {s}")
+    return runs
+
+
+def choose_run(runs: dict, run: int | None, allow_unsuccessful: bool, where: str) -> int:
+    """The run to export: ``run``, or the first successful one."""
+    success = runs["success"].astype(bool)
+    n = len(success)
+    if run is None:
+        ok = np.flatnonzero(success)
+        if len(ok):
+            return int(ok[0])
+        if not allow_unsuccessful:
+            raise ExportError(f"{where}: no run of the {n} balanced (none succeeded); pass "
+                              "--run I --allow-unsuccessful to export one anyway")
+        return int(np.argmax(runs["steps"]))
+    if not 0 <= run < n:
+        raise ExportError(f"{where}: --run {run} out of range (the file has runs 0 to "
+                          f"{n - 1})")
+    if not success[run] and not allow_unsuccessful:
+        good = np.flatnonzero(success)
+        hint = (f"; successful runs: {', '.join(map(str, good[:10]))}" if len(good)
+                else "; no run succeeded")
+        raise ExportError(f"{where}: run {run} never balanced ({int(runs['failures'][run])} "
+                          f"falls, unsuccessful){hint}; pass --allow-unsuccessful to export "
+                          "it anyway")
+    return int(run)
+
+
+# ------------------------------------------------------------------ the controller document
+
+
+def build(results: dict, runs: dict, algo: str, run: int, source: str = "") -> dict:
+    """The ``controller.json`` document of run ``run`` of ``algo``."""
+    where = f"{source}/results.json" if source else "results.json"
+    cfg = results["configs"].get(algo)
+    if not isinstance(cfg, dict) or not isinstance(cfg.get("agent"), dict):
+        raise ExportError(f"{where}: no config for algorithm {algo!r} (configs: "
+                          f"{', '.join(results['configs']) or 'none'})")
+    agent = cfg["agent"]
+    missing = [k for k in AGENT_FIELDS if k not in agent]
+    if missing:
+        raise ExportError(f"{where}: configs.{algo}.agent lacks {', '.join(missing)} "
+                          "(not an IM-Q-ELM config)")
+    env = dict(results["env_params"])
+    for k in ("dt", "max_force", "R", "m", "L", "g"):
+        if not isinstance(env.get(k), (int, float)):
+            raise ExportError(f"{where}: env_params.{k} missing or not a number")
+    arrays = {k: np.asarray(runs[k][run], np.float32) for k in ELM_ARRAYS}
+    bad = [k for k, v in arrays.items() if not np.all(np.isfinite(v))]
+    if bad:
+        raise ExportError(f"{source}/runs_{algo}.npz: run {run} has non-finite weights in "
+                          f"{', '.join(bad)}")
+    if arrays["q_b"].shape[0] != agent["n_hidden"]:
+        raise ExportError(f"{source}/runs_{algo}.npz: {arrays['q_b'].shape[0]} hidden units "
+                          f"but configs.{algo}.agent.n_hidden is {agent['n_hidden']} "
+                          "(files from different sweeps?)")
+    seed = results.get("seed")
+    success = bool(runs["success"][run])
+    prov = {
+        "algorithm": algo,
+        "run_index": run,
+        "seed": seed,
+        "run_key": (f"jax.random.fold_in(jax.random.PRNGKey({seed}), {run})"
+                    if seed is not None else None),
+        "succeeded": success,
+        "failures": int(runs["failures"][run]),
+        "failures_before_success": int(runs["failures"][run]) if success else None,
+        "steps": int(runs["steps"][run]),
+        "balance_time_s": (float(runs["balance_time_s"][run]) if "balance_time_s" in runs
+                           and success and math.isfinite(float(runs["balance_time_s"][run]))
+                           else None),
+        "attempt_steps": cfg.get("protocol", {}).get("success_steps"),
+        "env": results.get("env", "twip"),
+        "source": str(source),
+        "jax_version": results.get("jax_version"),
+        "exported_utc": datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "config": cfg,
+    }
+    return {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "policy": "actor_nearest" if agent["behaviour"] == "actor" else "q_greedy",
+        "obs": [{"name": n, "unit": u} for n, u in zip(OBS_NAMES, OBS_UNITS, strict=True)],
+        "obs_scale": [float(v) for v in agent["obs_scale"]],
+        "force_levels": [float(v) for v in agent["force_levels"]],
+        "max_force_N": float(env["max_force"]),
+        "action_input_gain": float(agent["action_input_gain"]),
+        "q_head": agent["q_head"],
+        "activation": agent["activation"],
+        "n_hidden": int(agent["n_hidden"]),
+        "q": {f: arrays[f"q_{f}"].tolist() for f in ("w", "b", "beta")},
+        "actor": {f: arrays[f"actor_{f}"].tolist() for f in ("w", "b", "beta")},
+        "env": env,
+        "provenance": prov,
+    }
+
+
+# ------------------------------------------------------------------ the C header
+
+
+def _c(v) -> str:
+    return f"{float(np.float32(v)):.9e}f"
+
+
+def _c_array(name: str, a: np.ndarray) -> str:
+    a = np.asarray(a, np.float32)
+    dims = "".join(f"[{d}]" for d in a.shape)
+
+    def body(x):
+        if x.ndim == 1:
+            return "{" + ", ".join(_c(v) for v in x) + "}"
+        return "{\n    " + ",\n    ".join(body(r) for r in x) + "}"
+
+    return f"static const float {name}{dims} = {body(a)};\n"
+
+
+_C_ACT = {
+    "bipolar_sigmoid": "tanhf(0.5f * z)",
+    "tanh": "tanhf(z)",
+    "sigmoid": "1.0f / (1.0f + expf(-z))",
+    "relu": "z > 0.0f ? z : 0.0f",
+}
+
+
+def c_header(doc: dict) -> str:
+    """``controller.h`` for the controller document ``doc`` (C99, needs ``-lm``)."""
+    q = {k: np.asarray(v, np.float32) for k, v in doc["q"].items()}
+    a = {k: np.asarray(v, np.float32) for k, v in doc["actor"].items()}
+    n, na = q["b"].shape[0], a["b"].shape[0]
+    levels = np.asarray(doc["force_levels"], np.float32)
+    p = doc["provenance"]
+    lines = [
+        f"/* IM-Q-ELM controller: {FORMAT} version {doc['format_version']} (docs/export.md).",
+        f" * {p['algorithm']}, run {p['run_index']}, seed {p['seed']}, "
+        f"{'succeeded' if p['succeeded'] else 'UNSUCCESSFUL run'}; policy {doc['policy']}.",
+        " * obs = {theta [rad], theta_dot [rad/s], x [m], x_dot [m/s]};",
+        " * imqelm_force(obs) returns the driving force in newtons (equal wheel torques",
+        " * F R / 2). C99, header only; link with -lm. Generated by imqelm_jax.export. */",
+        "#ifndef IMQELM_CONTROLLER_H",
+        "#define IMQELM_CONTROLLER_H",
+        "",
+        "#include <math.h>",
+        "",
+        f"#define IMQELM_FORMAT_VERSION {doc['format_version']}",
+        f"#define IMQELM_N_HIDDEN {n}",
+        f"#define IMQELM_N_ACTOR_HIDDEN {na}",
+        f"#define IMQELM_N_LEVELS {len(levels)}",
+        f"#define IMQELM_POLICY_Q_GREEDY {1 if doc['policy'] == 'q_greedy' else 0}",
+        f"#define IMQELM_Q_HEAD_VALUE_FORCE {1 if doc['q_head'] == 'value_force' else 0}",
+        "",
+        f"static const float imqelm_max_force = {_c(doc['max_force_N'])}; /* N */",
+        f"static const float imqelm_dt = {_c(doc['env']['dt'])}; /* s */",
+        f"static const float imqelm_action_input_gain = {_c(doc['action_input_gain'])};",
+        _c_array("imqelm_obs_scale", np.asarray(doc["obs_scale"], np.float32)).rstrip(),
+        _c_array("imqelm_force_levels", levels).rstrip(),
+        "/* evaluation ELM Net(5, n, 2): input [obs / obs_scale, gain * level] */",
+        _c_array("imqelm_q_w", q["w"]).rstrip(),
+        _c_array("imqelm_q_b", q["b"]).rstrip(),
+        _c_array("imqelm_q_beta", q["beta"]).rstrip(),
+        "/* action ELM Net(4, n, 1): input obs / obs_scale */",
+        _c_array("imqelm_actor_w", a["w"]).rstrip(),
+        _c_array("imqelm_actor_b", a["b"]).rstrip(),
+        _c_array("imqelm_actor_beta", a["beta"]).rstrip(),
+        "",
+        "static inline float imqelm_activation(float z) {",
+        f"    return {_C_ACT[doc['activation']]};",
+        "}",
+        "",
+        "/* Q(s, a) for force level `level` in [-1, 1] */",
+        "static inline float imqelm_q_value(const float obs[4], float level) {",
+        "    float x[5], v = imqelm_q_beta[IMQELM_N_HIDDEN][0];",
+        "    float f = imqelm_q_beta[IMQELM_N_HIDDEN][1];",
+        "    int i, j;",
+        "    for (i = 0; i < 4; ++i) x[i] = obs[i] / imqelm_obs_scale[i];",
+        "    x[4] = imqelm_action_input_gain * level;",
+        "    for (j = 0; j < IMQELM_N_HIDDEN; ++j) {",
+        "        float z = 0.0f, h;",
+        "        for (i = 0; i < 5; ++i) z += x[i] * imqelm_q_w[i][j];",
+        "        h = imqelm_activation(z + imqelm_q_b[j]);",
+        "        v += h * imqelm_q_beta[j][0];",
+        "        f += h * imqelm_q_beta[j][1];",
+        "    }",
+        "#if IMQELM_Q_HEAD_VALUE_FORCE",
+        "    return v + level * f;",
+        "#else",
+        "    (void)f;",
+        "    return v;",
+        "#endif",
+        "}",
+        "",
+        "/* the action ELM's force level, clipped to [-1, 1] */",
+        "static inline float imqelm_actor_level(const float obs[4]) {",
+        "    float out = imqelm_actor_beta[IMQELM_N_ACTOR_HIDDEN][0];",
+        "    int i, j;",
+        "    for (j = 0; j < IMQELM_N_ACTOR_HIDDEN; ++j) {",
+        "        float z = 0.0f;",
+        "        for (i = 0; i < 4; ++i)",
+        "            z += (obs[i] / imqelm_obs_scale[i]) * imqelm_actor_w[i][j];",
+        "        out += imqelm_activation(z + imqelm_actor_b[j]) * imqelm_actor_beta[j][0];",
+        "    }",
+        "    return out < -1.0f ? -1.0f : (out > 1.0f ? 1.0f : out);",
+        "}",
+        "",
+        "/* index into imqelm_force_levels of the policy's action (the first on ties) */",
+        "static inline int imqelm_level_index(const float obs[4]) {",
+        "    int k, best = 0;",
+        "#if IMQELM_POLICY_Q_GREEDY",
+        "    float q, best_q = imqelm_q_value(obs, imqelm_force_levels[0]);",
+        "    for (k = 1; k < IMQELM_N_LEVELS; ++k) {",
+        "        q = imqelm_q_value(obs, imqelm_force_levels[k]);",
+        "        if (q > best_q) { best_q = q; best = k; }",
+        "    }",
+        "#else",
+        "    float u = imqelm_actor_level(obs), d, best_d = fabsf(imqelm_force_levels[0] - u);",
+        "    for (k = 1; k < IMQELM_N_LEVELS; ++k) {",
+        "        d = fabsf(imqelm_force_levels[k] - u);",
+        "        if (d < best_d) { best_d = d; best = k; }",
+        "    }",
+        "#endif",
+        "    return best;",
+        "}",
+        "",
+        "/* the controller: driving force in newtons for obs = {theta, theta_dot, x, x_dot} */",
+        "static inline float imqelm_force(const float obs[4]) {",
+        "    return imqelm_force_levels[imqelm_level_index(obs)] * imqelm_max_force;",
+        "}",
+        "",
+        "#endif /* IMQELM_CONTROLLER_H */",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------ writing
+
+
+def write(out_dir, doc: dict, force: bool = False) -> list[Path]:
+    """Writes controller.json, controller.npz and controller.h into ``out_dir``; an existing
+    ``out_dir`` only with ``force``. Each file is written atomically."""
+    out = Path(out_dir)
+    if out.exists() and not force:
+        raise ExportError(f"{out}: already exists; pass --force to overwrite, or choose "
+                          "another --out")
+    if out.exists() and not out.is_dir():
+        raise ExportError(f"{out}: exists and is not a folder")
+    out.mkdir(parents=True, exist_ok=True)
+    arrays = {f"{net}_{f}": np.asarray(doc[net][f], np.float32)
+              for net in ("q", "actor") for f in ("w", "b", "beta")}
+    arrays["obs_scale"] = np.asarray(doc["obs_scale"], np.float32)
+    arrays["force_levels"] = np.asarray(doc["force_levels"], np.float32)
+    arrays["max_force_N"] = np.asarray(doc["max_force_N"], np.float32)
+    arrays["format_version"] = np.asarray(doc["format_version"], np.int32)
+    files = {
+        "controller.json": json.dumps(doc, indent=1),
+        "controller.h": c_header(doc),
+    }
+    written = []
+    for name, text in files.items():
+        tmp = out / (name + ".tmp")
+        tmp.write_text(text)
+        os.replace(tmp, out / name)
+        written.append(out / name)
+    tmp = out / "controller.tmp.npz"
+    np.savez(tmp, **arrays)
+    os.replace(tmp, out / "controller.npz")
+    written.append(out / "controller.npz")
+    return written
+
+
+def export(results_dir, algo: str, out_dir, run: int | None = None, force: bool = False,
+           allow_unsuccessful: bool = False) -> dict:
+    """Reads the sweep in ``results_dir`` and exports run ``run`` of ``algo`` (default: the
+    first successful run). Returns the controller document."""
+    results = load_results(results_dir)
+    runs = load_runs(results_dir, algo)
+    where = str(Path(results_dir) / f"runs_{algo}.npz")
+    r = choose_run(runs, run, allow_unsuccessful, where)
+    doc = build(results, runs, algo, r, str(results_dir))
+    if Path(out_dir).exists() and not force:  # checked before anything is written
+        raise ExportError(f"{out_dir}: already exists; pass --force to overwrite, or choose "
+                          "another --out")
+    write(out_dir, doc, force=force)
+    return doc
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m imqelm_jax.export", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--from", dest="src", required=True, metavar="RESULTS_DIR",
+                    help="a benchmarks.sweep output folder (results.json, runs_*.npz)")
+    ap.add_argument("--algo", default="im-q-elm", help="algorithm (default im-q-elm)")
+    ap.add_argument("--run", type=int, default=None, metavar="I",
+                    help="run index (default: the first successful run)")
+    ap.add_argument("--out", required=True, metavar="DIR", help="new output folder")
+    ap.add_argument("--force", action="store_true", help="write into an existing --out")
+    ap.add_argument("--allow-unsuccessful", action="store_true",
+                    help="export a run that never balanced")
+    args = ap.parse_args(argv)
+    try:
+        doc = export(args.src, args.algo, args.out, args.run, args.force,
+                     args.allow_unsuccessful)
+    except ExportError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    p = doc["provenance"]
+    print(f"exported {p['algorithm']} run {p['run_index']} "
+          f"({'succeeded' if p['succeeded'] else 'unsuccessful'}) to {args.out}: "
+          "controller.json, controller.npz, controller.h")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,348 @@
+"""Controller export (imqelm_jax.export), its NumPy evaluator (imqelm_jax.numpy_controller)
+and its C header, against the in-JAX greedy policy of the same trained weights."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from imqelm_jax import agent, elm
+from imqelm_jax import config as C
+from imqelm_jax import export as X
+from imqelm_jax import numpy_controller as nc
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def sweep_dir(tmp_path_factory):
+    """A real (tiny) sweep of im-q-elm: 3 seeds, success at 80 steps, up to 30 falls."""
+    from benchmarks import sweep
+
+    out = tmp_path_factory.mktemp("sweep")
+    rc = sweep.main(["--algos", "im-q-elm", "--seeds", "3", "--quiet", "--out", str(out),
+                     "--set", "protocol.success_steps=80", "--set", "protocol.max_failures=30",
+                     "--set", "protocol.chunk_steps=256", "--set", "agent.replay_size=256"])
+    assert rc == 0
+    with np.load(out / "runs_im-q-elm.npz") as d:
+        assert d["success"].any(), "the fixture sweep needs a successful run"
+    return out
+
+
+@pytest.fixture(scope="module")
+def exported(sweep_dir, tmp_path_factory):
+    out = tmp_path_factory.mktemp("exp") / "ctl"
+    assert X.main(["--from", str(sweep_dir), "--algo", "im-q-elm", "--out", str(out)]) == 0
+    return out
+
+
+def _jax_policy(sweep_dir, run):
+    doc = json.loads((sweep_dir / "results.json").read_text())
+    cfg = C.from_dict(doc["configs"]["im-q-elm"])
+    with np.load(sweep_dir / "runs_im-q-elm.npz") as d:
+        q = elm.ELM(*(jnp.asarray(d[f"q_{f}"][run]) for f in ("w", "b", "beta")))
+        a = elm.ELM(*(jnp.asarray(d[f"actor_{f}"][run]) for f in ("w", "b", "beta")))
+    st = agent.init(jax.random.PRNGKey(0), cfg.agent)._replace(q=q, actor=a)
+    return cfg, st
+
+
+def _jax_rollout(cfg, st, inits, steps, jit=True):
+    """Greedy rollout in JAX with envs.twip; after a fall, the next of ``inits``.
+    ``jit=False`` runs it op by op (eagerly), a Python loop over the same step."""
+    from envs import twip
+    from imqelm_jax.protocol import env_params
+
+    _, params = env_params(cfg)
+    inits = jnp.asarray(inits)
+
+    def body(carry, _):
+        s, nf = carry
+        obs = twip.observe(s)
+        force = agent.act_greedy(st, obs, cfg.agent) * params.max_force
+        _, s2, _, done, _ = twip.step(None, s, force, params)
+        nf2 = nf + done.astype(jnp.int32)
+        reset = twip.from_vector(inits[nf2 % inits.shape[0]], 0)
+        s3 = jax.tree.map(lambda a, b: jnp.where(done, a, b), reset, s2)
+        return (s3, nf2), (obs, force, done)
+
+    carry = (twip.from_vector(inits[0], 0), jnp.zeros((), jnp.int32))
+    if jit:
+        _, (obs, force, done) = jax.jit(
+            lambda c: jax.lax.scan(body, c, None, length=steps))(carry)
+        return np.asarray(obs), np.asarray(force), np.asarray(done)
+    rows = []
+    for _ in range(steps):
+        carry, row = body(carry, None)
+        rows.append([np.asarray(v) for v in row])
+    return tuple(np.asarray(col) for col in zip(*rows, strict=True))
+
+
+def _inits(n, seed=1):
+    rng = np.random.default_rng(seed)
+    half = np.asarray([0.05, 0.05, 0.05, 0.05, 0.0, 0.0], np.float32)
+    return (rng.uniform(-1, 1, (n, 6)) * half).astype(np.float32)
+
+
+def test_files_and_format(exported, sweep_dir):
+    names = sorted(p.name for p in exported.iterdir())
+    assert names == ["controller.h", "controller.json", "controller.npz"]
+    doc = json.loads((exported / "controller.json").read_text())
+    assert doc["format"] == "imqelm-controller" and doc["format_version"] == 1
+    assert [o["name"] for o in doc["obs"]] == ["theta", "theta_dot", "x", "x_dot"]
+    assert [o["unit"] for o in doc["obs"]] == ["rad", "rad/s", "m", "m/s"]
+    p = doc["provenance"]
+    with np.load(sweep_dir / "runs_im-q-elm.npz") as d:
+        first = int(np.flatnonzero(d["success"])[0])
+        assert p["run_index"] == first and p["succeeded"] is True  # default: first success
+        np.testing.assert_array_equal(np.asarray(doc["q"]["beta"], np.float32),
+                                      d["q_beta"][first])
+    assert p["algorithm"] == "im-q-elm" and p["seed"] == 0
+    assert doc["max_force_N"] == 2.0 and doc["env"]["dt"] == 0.01
+    assert doc["policy"] == "q_greedy" and doc["q_head"] == "value_force"
+    with np.load(exported / "controller.npz") as z:
+        np.testing.assert_array_equal(z["q_w"], np.asarray(doc["q"]["w"], np.float32))
+        np.testing.assert_array_equal(z["actor_beta"],
+                                      np.asarray(doc["actor"]["beta"], np.float32))
+
+
+def test_numpy_matches_jax_greedy(exported, sweep_dir):
+    ctl = nc.load(exported / "controller.json")
+    run = ctl.meta["provenance"]["run_index"]
+    cfg, st = _jax_policy(sweep_dir, run)
+    obs, force, _ = _jax_rollout(cfg, st, _inits(40), 400)
+    assert len(np.unique(force)) == 2  # both levels occur
+    # also states off the rollout, spread over the whole observation box
+    rng = np.random.default_rng(3)
+    extra = (rng.uniform(-1, 1, (200, 4)) * [0.2, 2.0, 0.5, 1.0]).astype(np.float32)
+    states = np.concatenate([obs, extra])
+    jax_f = np.asarray(jax.vmap(lambda o: agent.act_greedy(st, o, cfg.agent))(states)) * 2.0
+    jax_q = np.asarray(jax.vmap(lambda o: agent.q_values(st.q, o, cfg.agent))(states))
+    np_f = np.asarray([ctl.force(o) for o in states], np.float32)
+    np_q = np.asarray([ctl.q_values(o) for o in states])
+    np.testing.assert_allclose(np_q, jax_q, rtol=1e-5, atol=1e-5)
+    diff = np_f != jax_f
+    gap = np.abs(jax_q[:, 0] - jax_q[:, 1])
+    assert np.all(gap[diff] < 1e-5), "actions differ away from a tie"
+    assert diff.sum() <= 2
+
+
+def _numpy_rollout(ctl, inits, steps):
+    y, nf = inits[0].copy(), 0
+    obs, forces, dones = [], [], []
+    for _ in range(steps):
+        obs.append(y[:4].copy())
+        f = ctl.force(y[:4])
+        y, _, done = nc.step(y, f, ctl.env)
+        forces.append(f)
+        dones.append(done)
+        if done:
+            nf += 1
+            y = inits[nf % len(inits)].copy()
+    return np.asarray(obs), np.asarray(forces, np.float32), np.asarray(dones)
+
+
+def test_numpy_rollout_follows_jax(exported, sweep_dir):
+    """200 closed-loop steps (with falls and resets) of the exported controller in NumPy
+    against the same weights in JAX, run eagerly: the same actions at every step and the
+    same states to float32 round-off."""
+    ctl = nc.load(exported)
+    cfg, st = _jax_policy(sweep_dir, ctl.meta["provenance"]["run_index"])
+    inits = _inits(30, seed=5)
+    j_obs, j_force, j_done = _jax_rollout(cfg, st, inits, 200, jit=False)
+    n_obs, n_force, n_done = _numpy_rollout(ctl, inits, 200)
+    np.testing.assert_array_equal(n_force, j_force)
+    np.testing.assert_array_equal(n_done, j_done)
+    np.testing.assert_allclose(n_obs, j_obs, rtol=1e-5, atol=1e-6)
+    assert 1 <= n_done.sum() < 30  # trials of some length, ended by falls
+
+
+def test_numpy_rollout_follows_jitted_jax(exported, sweep_dir):
+    """Against the jit-compiled rollout (what the protocol runs) XLA's fusion rounds some
+    float32 operations differently (1 ulp per step); the upright robot is open-loop
+    unstable (about e^(11 t)), so the states agree tightly only for a while."""
+    ctl = nc.load(exported)
+    cfg, st = _jax_policy(sweep_dir, ctl.meta["provenance"]["run_index"])
+    inits = _inits(30, seed=5)
+    j_obs, j_force, _ = _jax_rollout(cfg, st, inits, 200, jit=True)
+    n_obs, n_force, _ = _numpy_rollout(ctl, inits, 200)
+    np.testing.assert_array_equal(n_force[:40], j_force[:40])
+    np.testing.assert_allclose(n_obs[:40], j_obs[:40], rtol=1e-4, atol=1e-4)
+
+
+def test_numpy_dynamics_match_envs_twip():
+    from envs import twip
+
+    p = twip.default_params()
+    env = {k: float(v) for k, v in vars(p).items() if not k.startswith("_")}
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        y = (rng.uniform(-1, 1, 6) * [0.2, 2, 1, 1, 0.5, 1]).astype(np.float32)
+        u = (rng.uniform(-1, 1, 2) * 0.04).astype(np.float32)
+        np.testing.assert_allclose(nc.dynamics(y, u, env), np.asarray(twip.dynamics(y, u, p)),
+                                   rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(nc.integrate(y, u, env),
+                                   np.asarray(twip.integrate(y, u, p)), rtol=1e-5, atol=1e-6)
+
+
+def test_numpy_controller_imports_no_jax(exported):
+    code = (
+        "import sys\n"
+        "from imqelm_jax import numpy_controller as nc\n"
+        f"c = nc.load({str(exported)!r})\n"
+        "print(c.force([0.01, 0.0, 0.0, 0.0]))\n"
+        "r = nc.run_trial(c, max_steps=100)\n"
+        "bad = [m for m in sys.modules if m == 'jax' or m.startswith(('jax.', 'jaxlib'))]\n"
+        "assert not bad, bad\n"
+        "print('ok', r['steps'])\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
+                         text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert "ok" in out.stdout
+
+
+def test_c_header_matches_python(exported, tmp_path):
+    gcc = shutil.which("gcc")
+    assert gcc, "gcc is required for this test"
+    main_c = tmp_path / "main.c"
+    main_c.write_text(
+        '#include <stdio.h>\n#include "controller.h"\n'
+        "int main(void) {\n  float o[4];\n"
+        '  while (scanf("%f %f %f %f", &o[0], &o[1], &o[2], &o[3]) == 4) {\n'
+        '    printf("%.9g", imqelm_force(o));\n'
+        "    for (int k = 0; k < IMQELM_N_LEVELS; ++k)\n"
+        '      printf(" %.9g", imqelm_q_value(o, imqelm_force_levels[k]));\n'
+        '    printf(" %.9g\\n", imqelm_actor_level(o));\n'
+        "  }\n  return 0;\n}\n")
+    exe = tmp_path / "ctl"
+    cc = subprocess.run([gcc, "-std=c99", "-O2", "-Wall", "-Wextra", "-Werror",
+                         "-I", str(exported), str(main_c), "-o", str(exe), "-lm"],
+                        capture_output=True, text=True)
+    assert cc.returncode == 0, cc.stderr
+    ctl = nc.load(exported)
+    rng = np.random.default_rng(7)
+    obs = (rng.uniform(-1, 1, (64, 4)) * [0.2, 2.0, 0.5, 1.0]).astype(np.float32)
+    text = "\n".join(" ".join(f"{v:.9g}" for v in o) for o in obs) + "\n"
+    run = subprocess.run([str(exe)], input=text, capture_output=True, text=True, timeout=30)
+    assert run.returncode == 0, run.stderr
+    got = np.asarray([[float(v) for v in line.split()] for line in run.stdout.splitlines()])
+    assert got.shape == (64, 2 + len(ctl.force_levels))
+    py_q = np.asarray([ctl.q_values(o) for o in obs])
+    np.testing.assert_allclose(got[:, 1:-1], py_q, rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(got[:, -1], [ctl.actor_level(o) for o in obs],
+                               rtol=1e-4, atol=1e-6)
+    py_f = np.asarray([ctl.force(o) for o in obs])
+    tie = np.abs(py_q[:, 0] - py_q[:, 1]) < 1e-4 * np.abs(py_q).max(axis=1)
+    np.testing.assert_allclose(got[~tie, 0], py_f[~tie], rtol=1e-4)
+    assert set(np.unique(got[:, 0])) <= {-2.0, 2.0}
+
+
+# ------------------------------------------------------------------ errors
+
+
+def _err(capsys, argv):
+    rc = X.main(argv)
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert "Traceback" not in err and err.startswith("error: ")
+    return err
+
+
+def test_error_missing_and_foreign(sweep_dir, tmp_path, capsys):
+    out = str(tmp_path / "o")
+    err = _err(capsys, ["--from", str(tmp_path / "nope"), "--out", out])
+    assert "nope" in err
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert "results.json: missing" in _err(capsys, ["--from", str(empty), "--out", out])
+
+    trunc = tmp_path / "trunc"
+    shutil.copytree(sweep_dir, trunc)
+    text = (trunc / "results.json").read_text()
+    (trunc / "results.json").write_text(text[: len(text) // 2])
+    err = _err(capsys, ["--from", str(trunc), "--out", out])
+    assert "results.json" in err and "not valid JSON" in err
+
+    (trunc / "results.json").write_text(json.dumps({"hello": 1}))
+    err = _err(capsys, ["--from", str(trunc), "--out", out])
+    assert "not a benchmarks.sweep results file" in err
+
+    shutil.copy(sweep_dir / "results.json", trunc / "results.json")
+    npz = trunc / "runs_im-q-elm.npz"
+    data = npz.read_bytes()
+    npz.write_bytes(data[: len(data) // 2])
+    err = _err(capsys, ["--from", str(trunc), "--out", out])
+    assert "runs_im-q-elm.npz" in err and "not a readable .npz" in err
+
+    np.savez(npz, something=np.zeros(3))
+    err = _err(capsys, ["--from", str(trunc), "--out", out])
+    assert "runs_im-q-elm.npz" in err and "missing arrays" in err
+
+    err = _err(capsys, ["--from", str(sweep_dir), "--algo", "q-elm", "--out", out])
+    assert "runs_q-elm.npz: missing" in err
+    assert not Path(out).exists()
+
+
+def test_error_out_exists_never_overwritten(sweep_dir, exported, capsys):
+    before = {p.name: p.read_bytes() for p in exported.iterdir()}
+    err = _err(capsys, ["--from", str(sweep_dir), "--out", str(exported)])
+    assert "already exists" in err and "--force" in err
+    assert {p.name: p.read_bytes() for p in exported.iterdir()} == before
+
+
+def test_force_overwrites(sweep_dir, tmp_path):
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / "controller.json").write_text("old")
+    assert X.main(["--from", str(sweep_dir), "--out", str(out), "--force"]) == 0
+    assert json.loads((out / "controller.json").read_text())["format"] == "imqelm-controller"
+
+
+def test_unsuccessful_run_refused(sweep_dir, tmp_path, capsys):
+    src = tmp_path / "fail"
+    shutil.copytree(sweep_dir, src)
+    with np.load(src / "runs_im-q-elm.npz") as d:
+        arrays = {k: d[k] for k in d.files}
+    arrays["success"] = np.zeros_like(arrays["success"])
+    np.savez(src / "runs_im-q-elm.npz", **arrays)
+    out = str(tmp_path / "o")
+    err = _err(capsys, ["--from", str(src), "--out", out])
+    assert "none succeeded" in err and "--allow-unsuccessful" in err
+    err = _err(capsys, ["--from", str(src), "--run", "1", "--out", out])
+    assert "run 1 never balanced" in err
+    assert "out of range" in _err(capsys, ["--from", str(src), "--run", "9", "--out", out])
+    assert not Path(out).exists()
+    assert X.main(["--from", str(src), "--run", "1", "--allow-unsuccessful",
+                   "--out", out]) == 0
+    doc = json.loads((Path(out) / "controller.json").read_text())
+    assert doc["provenance"]["succeeded"] is False and doc["provenance"]["run_index"] == 1
+    assert "UNSUCCESSFUL" in (Path(out) / "controller.h").read_text()
+
+
+def test_cli_subprocess_no_traceback(tmp_path):
+    out = subprocess.run([sys.executable, "-m", "imqelm_jax.export", "--from",
+                          str(tmp_path / "missing"), "--out", str(tmp_path / "o")],
+                         cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2
+    assert "Traceback" not in out.stderr and "missing" in out.stderr
+
+
+def test_loader_rejects_other_versions(exported, tmp_path):
+    doc = json.loads((exported / "controller.json").read_text())
+    doc["format_version"] = 99
+    p = tmp_path / "controller.json"
+    p.write_text(json.dumps(doc))
+    with pytest.raises(nc.FormatError, match="format_version 99"):
+        nc.load(p)
+    doc["format"] = "other"
+    p.write_text(json.dumps(doc))
+    with pytest.raises(nc.FormatError, match="not an imqelm-controller"):
+        nc.load(p)
