@@ -63,6 +63,7 @@ def parse_args(argv):
     ap.add_argument("--ppo-seeds", default="8",
                     help="seeds for brax-ppo (trained one at a time; part of --algos all)")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
+    ap.add_argument("--no-figures", action="store_true", help="skip the figures")
     return ap.parse_args(argv)
 
 
@@ -348,6 +349,12 @@ def main(argv=None) -> int:
             print(f"warning: {name}: {r['nonfinite_failures']} falls came from a NaN/inf state "
                   f"in {r['runs_with_nonfinite']} runs", file=sys.stderr)
     (out / "table.txt").write_text(table + "\n")
+    if not args.no_figures:
+        from imqelm_jax.figures import make_figures
+
+        doc["figures"] = [os.path.relpath(f, out) for f in make_figures(out)]
+        write_json(out / "results.json", doc)
+        print(f"wrote {len(doc['figures'])} figure files to {out / 'figures'}")
     print(f"\nwrote {out / 'results.json'}")
     return 0
 

@@ -26,7 +26,6 @@ import json
 import math
 import os
 import sys
-import zipfile
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -83,7 +82,7 @@ def load_runs(results_dir, algo: str) -> dict[str, np.ndarray]:
     try:
         with np.load(path, allow_pickle=False) as d:
             runs = {k: np.asarray(d[k]) for k in d.files}
-    except (zipfile.BadZipFile, EOFError, OSError, ValueError, KeyError) as e:
+    except Exception as e:  # a damaged zip raises BadZipFile, EOFError, zlib.error, ...
         raise ExportError(f"{path}: not a readable .npz (truncated or corrupt? "
                           f"{type(e).__name__}: {e})") from None
     missing = [k for k in NEEDED if k not in runs]

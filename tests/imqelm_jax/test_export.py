@@ -209,7 +209,9 @@ def test_numpy_controller_imports_no_jax(exported):
     assert "ok" in out.stdout
 
 
-def test_c_header_matches_python(exported, tmp_path):
+def _compile(header_dir, tmp_path):
+    """A tiny C main around controller.h: reads observations from stdin, prints the
+    force, Q for every level, and the action ELM's level."""
     gcc = shutil.which("gcc")
     assert gcc, "gcc is required for this test"
     main_c = tmp_path / "main.c"
@@ -224,16 +226,30 @@ def test_c_header_matches_python(exported, tmp_path):
         "  }\n  return 0;\n}\n")
     exe = tmp_path / "ctl"
     cc = subprocess.run([gcc, "-std=c99", "-O2", "-Wall", "-Wextra", "-Werror",
-                         "-I", str(exported), str(main_c), "-o", str(exe), "-lm"],
+                         "-I", str(header_dir), str(main_c), "-o", str(exe), "-lm"],
                         capture_output=True, text=True)
     assert cc.returncode == 0, cc.stderr
+
+    def run_c(obs):
+        text = "\n".join(" ".join(f"{v:.9g}" for v in o) for o in obs) + "\n"
+        r = subprocess.run([str(exe)], input=text, capture_output=True, text=True,
+                           timeout=30)
+        assert r.returncode == 0, r.stderr
+        return np.asarray([[float(v) for v in ln.split()] for ln in r.stdout.splitlines()])
+
+    return run_c
+
+
+def _obs(n, seed):
+    rng = np.random.default_rng(seed)
+    return (rng.uniform(-1, 1, (n, 4)) * [0.2, 2.0, 0.5, 1.0]).astype(np.float32)
+
+
+def test_c_header_matches_python(exported, tmp_path):
+    run_c = _compile(exported, tmp_path)
     ctl = nc.load(exported)
-    rng = np.random.default_rng(7)
-    obs = (rng.uniform(-1, 1, (64, 4)) * [0.2, 2.0, 0.5, 1.0]).astype(np.float32)
-    text = "\n".join(" ".join(f"{v:.9g}" for v in o) for o in obs) + "\n"
-    run = subprocess.run([str(exe)], input=text, capture_output=True, text=True, timeout=30)
-    assert run.returncode == 0, run.stderr
-    got = np.asarray([[float(v) for v in line.split()] for line in run.stdout.splitlines()])
+    obs = _obs(64, 7)
+    got = run_c(obs)
     assert got.shape == (64, 2 + len(ctl.force_levels))
     py_q = np.asarray([ctl.q_values(o) for o in obs])
     np.testing.assert_allclose(got[:, 1:-1], py_q, rtol=1e-4, atol=1e-6)
@@ -346,3 +362,31 @@ def test_loader_rejects_other_versions(exported, tmp_path):
     p.write_text(json.dumps(doc))
     with pytest.raises(nc.FormatError, match="not an imqelm-controller"):
         nc.load(p)
+
+
+def test_actor_policy_numpy_c_jax(exported, sweep_dir, tmp_path):
+    """``policy = "actor_nearest"`` (training with ``behaviour = "actor"``): the action
+    ELM rounded to the nearest level, the same in NumPy, C and ``agent.act_greedy``."""
+    import dataclasses
+
+    doc = json.loads((exported / "controller.json").read_text())
+    doc["policy"] = "actor_nearest"
+    doc["force_levels"] = [-1.0, -0.5, 0.0, 0.5, 1.0]
+    d = tmp_path / "actor"
+    d.mkdir()
+    (d / "controller.json").write_text(json.dumps(doc))
+    (d / "controller.h").write_text(X.c_header(doc))
+    ctl = nc.load(d)
+    cfg, st = _jax_policy(sweep_dir, doc["provenance"]["run_index"])
+    a_cfg = dataclasses.replace(cfg.agent, behaviour="actor",
+                                force_levels=tuple(doc["force_levels"]))
+    obs = _obs(128, 11)
+    jax_f = np.asarray(jax.vmap(lambda o: agent.act_greedy(st, o, a_cfg))(obs)) * 2.0
+    np_f = np.asarray([ctl.force(o) for o in obs], np.float32)
+    c_f = _compile(d, tmp_path)(obs)[:, 0]
+    u = np.asarray([ctl.actor_level(o) for o in obs])
+    # a tie: u half-way between two levels
+    tie = np.abs(np.abs(u[:, None] - np.asarray(doc["force_levels"])).min(1) - 0.25) < 1e-5
+    np.testing.assert_array_equal(np_f[~tie], jax_f[~tie])
+    np.testing.assert_allclose(c_f[~tie], np_f[~tie], rtol=1e-4)
+    assert len(np.unique(np_f)) >= 2
