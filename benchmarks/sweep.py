@@ -64,6 +64,11 @@ def parse_args(argv):
                     help="seeds for brax-ppo (trained one at a time; part of --algos all)")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
     ap.add_argument("--no-figures", action="store_true", help="skip the figures")
+    ap.add_argument("--checkpoint-every", default="16", metavar="CHUNKS",
+                    help="save the batched state to OUT/checkpoints/<algo> every CHUNKS chunks "
+                         "(0: only at the end)")
+    ap.add_argument("--resume", metavar="DIR",
+                    help="continue the interrupted sweep in DIR (same options as before)")
     return ap.parse_args(argv)
 
 
@@ -137,12 +142,18 @@ def _check_env_overrides(cfg):
                              set(params.__dataclass_fields__) - static)
 
 
-def run_algo(cfg, n_runs: int, seed: int, progress: bool = True):
-    """One algorithm over ``n_runs`` seeds. Returns (summary dict, per-run dict, state)."""
+def run_algo(cfg, n_runs: int, seed: int, progress: bool = True, ckpt_dir: Path | None = None,
+             ckpt_every: int = 0, stop_after: int | None = None):
+    """One algorithm over ``n_runs`` seeds. Returns (summary dict, per-run dict, state).
+
+    With ``ckpt_dir``, the batched state is saved there every ``ckpt_every`` chunks and at
+    the end, and a run found there is continued from its latest checkpoint (the config and
+    seed must match). ``stop_after`` (chunks) simulates an interruption for tests."""
     import jax
     import jax.numpy as jnp
 
-    from imqelm_jax import protocol, stats
+    from imqelm_jax import checkpoint, protocol, stats
+    from imqelm_jax import config as C
 
     env, params = protocol.env_params(cfg)
     runner = protocol.make_runner(cfg, params)
@@ -153,6 +164,14 @@ def run_algo(cfg, n_runs: int, seed: int, progress: bool = True):
     state = runner.init(keys)
     runner.compile_for(state)  # the full-size chunk; compacted sizes compile on demand
     compile_s = time.perf_counter() - t0
+    meta = {"config": C.to_dict(cfg), "seed": seed, "n_runs": n_runs}
+    start = 0
+    if ckpt_dir is not None and checkpoint.latest(ckpt_dir) is not None:
+        state, start, old = checkpoint.restore(ckpt_dir, state)
+        if old.get("config") != json.loads(json.dumps(meta["config"])) or \
+                old.get("seed") != seed or old.get("n_runs") != n_runs:
+            raise checkpoint.CheckpointError(
+                f"{ckpt_dir}: checkpoint was written for another config, seed or seed count")
 
     bar = None
     if progress:
@@ -161,7 +180,14 @@ def run_algo(cfg, n_runs: int, seed: int, progress: bool = True):
         bar = tqdm(total=n_runs, desc=f"{cfg.algo:>10s}", unit="run", leave=True,
                    file=sys.stderr, dynamic_ncols=True)
 
+    class _Stop(Exception):
+        pass
+
     def on_chunk(st, i):
+        if ckpt_dir is not None and ckpt_every and i % ckpt_every == 0:
+            checkpoint.save(ckpt_dir, st, i, meta)
+        if stop_after is not None and i >= stop_after:
+            raise _Stop
         if bar is not None:
             d = int(jnp.sum(st.done))
             bar.n = d
@@ -170,8 +196,14 @@ def run_algo(cfg, n_runs: int, seed: int, progress: bool = True):
             bar.refresh()
 
     t1 = time.perf_counter()
-    state = protocol.run_batch(runner, keys, state=state, on_chunk=on_chunk)
+    try:
+        state = protocol.run_batch(runner, keys, state=state, start_chunk=start,
+                                   on_chunk=on_chunk)
+    except _Stop:
+        return None
     jax.block_until_ready(state.t)
+    if ckpt_dir is not None:
+        checkpoint.save(ckpt_dir, state, 10**9, meta)  # the finished state
     run_s = time.perf_counter() - t1
     if bar is not None:
         bar.close()
@@ -253,6 +285,10 @@ def write_json(path: Path, obj) -> None:
     os.replace(tmp, path)
 
 
+#: tests set this to interrupt a sweep after so many chunks of an algorithm
+_STOP_AFTER = None
+
+
 def save_runs(path: Path, state, per_run: dict) -> None:
     """Per-run arrays, the figure traces and the trained ELMs of every run (for figures and
     controller export): ``train_trace`` / ``trial_trace`` with channels
@@ -293,7 +329,23 @@ def main(argv=None) -> int:
 
     from imqelm_jax.protocol import env_params
 
-    out = Path(args.out).absolute()
+    try:
+        every = _positive_int("--checkpoint-every", args.checkpoint_every, 0, 10**6)
+    except UsageError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    out = Path(args.resume or args.out).absolute()
+    previous, previous_cfgs = {}, {}
+    if args.resume:
+        try:
+            old_doc = json.loads((out / "results.json").read_text())
+            previous, previous_cfgs = old_doc["algorithms"], old_doc["configs"]
+        except FileNotFoundError:
+            pass
+        except (json.JSONDecodeError, KeyError, TypeError):
+            print(f"error: {out / 'results.json'} is not a sweep's results file",
+                  file=sys.stderr)
+            return 2
     out.mkdir(parents=True, exist_ok=True)
     first = next(iter(cfgs.values()))
     _, params = env_params(first)
@@ -311,8 +363,28 @@ def main(argv=None) -> int:
         "comparisons": {},
     }
     per_runs = {}
+    from imqelm_jax.checkpoint import CheckpointError
+
     for name, cfg in cfgs.items():
-        summary, per_run, state = run_algo(cfg, n_runs, int(args.seed), progress=not args.quiet)
+        old = previous.get(name)
+        same_cfg = previous_cfgs.get(name) == json.loads(json.dumps(C.to_dict(cfg)))
+        if old is not None and old.get("n_runs") == n_runs and same_cfg:
+            per_run = {k: np.asarray(v) for k, v in old["per_run"].items()}
+            per_runs[name] = per_run
+            doc["algorithms"][name] = old
+            print(f"{name}: finished in the interrupted sweep, kept", file=sys.stderr)
+            continue
+        try:
+            res = run_algo(cfg, n_runs, int(args.seed), progress=not args.quiet,
+                           ckpt_dir=out / "checkpoints" / name, ckpt_every=every,
+                           stop_after=_STOP_AFTER)
+        except CheckpointError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        if res is None:
+            print(f"{name}: stopped after {_STOP_AFTER} chunks (checkpoint kept)", file=sys.stderr)
+            return 3
+        summary, per_run, state = res
         save_runs(out / f"runs_{name}.npz", state, per_run)
         summary["attempt_steps"] = cfg.protocol.success_steps
         summary["max_failures"] = cfg.protocol.max_failures

@@ -1,0 +1,92 @@
+"""Checkpoints of a batched protocol run with orbax-checkpoint.
+
+A checkpoint holds the whole batched :class:`~imqelm_jax.protocol.RunState` (every run's
+agent, environment, counters and PRNG key) and, as JSON, the chunk index to continue from,
+the config and the run keys' seed. Since a run is a pure function of its key and config,
+continuing from a checkpoint gives the same result as never stopping.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+FORMAT = "imqelm-sweep-checkpoint"
+VERSION = 1
+
+
+class CheckpointError(RuntimeError):
+    """A missing, unreadable or foreign checkpoint; the message names the folder."""
+
+
+def _manager(directory: Path, max_to_keep: int = 1):
+    import orbax.checkpoint as ocp
+
+    return ocp.CheckpointManager(
+        Path(directory).absolute(),
+        options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True),
+    )
+
+
+def save(directory: Path, state, next_chunk: int, meta: dict[str, Any]) -> None:
+    """Saves ``state`` as step ``next_chunk`` and waits until it is committed, so a kill
+    right after returns loses nothing that was saved."""
+    import orbax.checkpoint as ocp
+
+    mngr = _manager(directory)
+    body = {"format": FORMAT, "version": VERSION, "next_chunk": int(next_chunk), **meta}
+    mngr.save(int(next_chunk), args=ocp.args.Composite(
+        state=ocp.args.StandardSave(jax.device_get(state)),
+        meta=ocp.args.JsonSave(json.loads(json.dumps(body, default=_plain)))), force=True)
+    mngr.wait_until_finished()
+    mngr.close()
+
+
+def latest(directory: Path) -> int | None:
+    directory = Path(directory)
+    if not directory.is_dir():
+        return None
+    mngr = _manager(directory)
+    step = mngr.latest_step()
+    mngr.close()
+    return step
+
+
+def restore(directory: Path, template) -> tuple[Any, int, dict]:
+    """The latest checkpoint in ``directory`` restored into the structure of ``template``
+    (a freshly initialised batched state of the same config and batch size)."""
+    import orbax.checkpoint as ocp
+
+    directory = Path(directory)
+    step = latest(directory)
+    if step is None:
+        raise CheckpointError(f"{directory}: no finished checkpoint found")
+    mngr = _manager(directory)
+    try:
+        meta = mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+        if meta.get("format") != FORMAT or meta.get("version") != VERSION:
+            raise CheckpointError(f"{directory}: not a {FORMAT} v{VERSION} checkpoint")
+        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, template)
+        out = mngr.restore(step, args=ocp.args.Composite(
+            state=ocp.args.StandardRestore(abstract)))
+    except CheckpointError:
+        raise
+    except Exception as e:  # orbax raises many types for truncated or foreign files
+        raise CheckpointError(f"{directory}: cannot restore checkpoint {step}: {e}") from None
+    finally:
+        mngr.close()
+    return out["state"], int(meta["next_chunk"]), meta
+
+
+def _plain(x):
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, (np.floating,)):
+        return float(x)
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    return str(x)

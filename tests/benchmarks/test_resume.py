@@ -1,0 +1,46 @@
+import json
+
+import numpy as np
+import pytest
+
+from benchmarks import sweep
+from imqelm_jax import checkpoint
+
+SMALL = ["--seeds", "4", "--set", "protocol.max_failures=40", "--set", "protocol.success_steps=300",
+         "--set", "protocol.chunk_steps=256", "--set", "agent.replay_size=256", "--quiet",
+         "--no-figures", "--checkpoint-every", "1"]
+
+
+def _per_run(d):
+    return {a: r["per_run"] for a, r in json.loads((d / "results.json").read_text())
+            ["algorithms"].items()}
+
+
+def test_interrupted_sweep_resumes_to_identical_results(tmp_path, monkeypatch):
+    whole = tmp_path / "whole"
+    assert sweep.main(SMALL + ["--out", str(whole)]) == 0
+    part = tmp_path / "part"
+    monkeypatch.setattr(sweep, "_STOP_AFTER", 2)  # killed after 2 chunks of the first algo
+    assert sweep.main(SMALL + ["--out", str(part)]) == 3
+    assert checkpoint.latest(part / "checkpoints" / "im-q-elm") == 2
+    monkeypatch.setattr(sweep, "_STOP_AFTER", None)
+    assert sweep.main(SMALL + ["--resume", str(part)]) == 0
+    a, b = _per_run(whole), _per_run(part)
+    assert set(a) == set(b) == {"im-q-elm", "q-elm"}
+    for algo in a:
+        for k in ("success", "failures", "steps", "trial_lengths"):
+            np.testing.assert_array_equal(np.asarray(a[algo][k]), np.asarray(b[algo][k]))
+
+
+def test_resume_refuses_another_config(tmp_path, monkeypatch):
+    monkeypatch.setattr(sweep, "_STOP_AFTER", 1)
+    assert sweep.main(SMALL + ["--out", str(tmp_path)]) == 3
+    monkeypatch.setattr(sweep, "_STOP_AFTER", None)
+    assert sweep.main(SMALL + ["--resume", str(tmp_path), "--set", "agent.xi=0.3"]) == 2
+
+
+def test_foreign_checkpoint_folder_is_a_clear_error(tmp_path):
+    (tmp_path / "0").mkdir()
+    (tmp_path / "0" / "junk").write_text("not a checkpoint")
+    with pytest.raises(checkpoint.CheckpointError, match=str(tmp_path)):
+        checkpoint.restore(tmp_path, {"x": np.zeros(2)})
