@@ -51,7 +51,7 @@ def parse_args(argv):
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--env", default="twip", help="environment name (twip, cartpole)")
     ap.add_argument("--seeds", default="256", help="number of runs per algorithm (>= 1)")
-    ap.add_argument("--algos", default="im-q-elm,q-elm",
+    ap.add_argument("--algos", default="im-q-elm,q-elm,im-elm-ac,elm-ac",
                     help=f"comma-separated algorithms, or 'all' ({', '.join(ALGOS)})")
     ap.add_argument("--preset", default="paper", help=f"config preset ({', '.join(PRESETS)})")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
@@ -62,6 +62,9 @@ def parse_args(argv):
     ap.add_argument("--out", default="results", help="output folder for results.json")
     ap.add_argument("--ppo-seeds", default="8",
                     help="seeds for brax-ppo (trained one at a time; part of --algos all)")
+    ap.add_argument("--devices", default="all", metavar="N|all",
+                    help="shard each algorithm's batch of runs over the first N local devices "
+                         "(default: all; 1: no sharding)")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
     ap.add_argument("--no-figures", action="store_true", help="skip the figures")
     ap.add_argument("--checkpoint-every", default="16", metavar="CHUNKS",
@@ -143,8 +146,11 @@ def _check_env_overrides(cfg):
 
 
 def run_algo(cfg, n_runs: int, seed: int, progress: bool = True, ckpt_dir: Path | None = None,
-             ckpt_every: int = 0, stop_after: int | None = None):
+             ckpt_every: int = 0, stop_after: int | None = None, devices=None):
     """One algorithm over ``n_runs`` seeds. Returns (summary dict, per-run dict, state).
+
+    ``devices`` (None: all local devices; an int n: the first n) is passed to
+    ``protocol.make_runner``: the runs are sharded over them.
 
     With ``ckpt_dir``, the batched state is saved there every ``ckpt_every`` chunks and at
     the end, and a run found there is continued from its latest checkpoint (the config and
@@ -156,7 +162,7 @@ def run_algo(cfg, n_runs: int, seed: int, progress: bool = True, ckpt_dir: Path 
     from imqelm_jax import config as C
 
     env, params = protocol.env_params(cfg)
-    runner = protocol.make_runner(cfg, params)
+    runner = protocol.make_runner(cfg, params, devices=devices)
     base = jax.random.PRNGKey(seed)
     keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(n_runs))
 
@@ -219,6 +225,7 @@ def run_algo(cfg, n_runs: int, seed: int, progress: bool = True, ckpt_dir: Path 
         "nonfinite_failures": int(per_run["nonfinite_failures"].sum()),
         "runs_with_nonfinite": int((per_run["nonfinite_failures"] > 0).sum()),
         "unfinished_runs": int((~per_run["done"]).sum()),
+        "n_devices": runner.n_devices,
     })
     return summary, per_run, state
 
@@ -331,6 +338,8 @@ def main(argv=None) -> int:
 
     try:
         every = _positive_int("--checkpoint-every", args.checkpoint_every, 0, 10**6)
+        devices = (None if args.devices == "all" else
+                   _positive_int("--devices", args.devices, 1, len(jax.local_devices())))
     except UsageError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -377,7 +386,7 @@ def main(argv=None) -> int:
         try:
             res = run_algo(cfg, n_runs, int(args.seed), progress=not args.quiet,
                            ckpt_dir=out / "checkpoints" / name, ckpt_every=every,
-                           stop_after=_STOP_AFTER)
+                           stop_after=_STOP_AFTER, devices=devices)
         except CheckpointError as e:
             print(f"error: {e}", file=sys.stderr)
             return 2

@@ -25,6 +25,15 @@ class Algorithm(NamedTuple):
 _REGISTRY: dict[str, Algorithm] = {}
 
 
+def _elm_ac_default():
+    from imqelm_jax.baselines import adhdp
+
+    # within the paper's structure: 8 hidden units per ELM (frozen: extreme learning
+    # machines), gamma 0.86, the §4.1 band reward; the IM weight xi is our choice
+    return adhdp.ADHDPConfig(n_hidden=8, gamma=0.86, reward="band", freeze_hidden=True,
+                             xi=0.5)
+
+
 def register(alg: Algorithm) -> None:
     _REGISTRY[alg.name] = alg
 
@@ -71,5 +80,21 @@ def _load_builtin() -> None:
                        "IM-Q-ELM: Q-learning with ELMs and the intrinsic reward of eq. 6"))
     register(Algorithm("q-elm", agent, AgentConfig, validate_agent, im(False),
                        "plain-RL ablation: the same agent with xi = 0 (Figs. 8, 9)"))
+    from imqelm_jax.baselines import adhdp
+
+    def elm_ac(on: bool):
+        def adapt(a):
+            a = (a if isinstance(a, adhdp.ADHDPConfig) and a.freeze_hidden
+                 else _elm_ac_default())
+            return dataclasses.replace(a, intrinsic=on)
+
+        return adapt
+
+    register(Algorithm("im-elm-ac", adhdp, adhdp.ADHDPConfig, adhdp.validate, elm_ac(True),
+                       "IM-Q-ELM read as an ELM actor-critic: action ELM Net(4,8,1) and "
+                       "evaluation ELM Net(5,8,1) with fixed random hidden layers, output "
+                       "weights by the eq. 4 TD error, R = xi H + eta r (eq. 6)"))
+    register(Algorithm("elm-ac", adhdp, adhdp.ADHDPConfig, adhdp.validate, elm_ac(False),
+                       "the same ELM actor-critic with xi = 0 (plain RL)"))
     _loaded = True
     from imqelm_jax import baselines  # noqa: F401  (registers ase-ace and adhdp)

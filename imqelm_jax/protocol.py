@@ -199,27 +199,75 @@ class Runner(NamedTuple):
     chunk: Any  # (batched RunState, chunk_index) -> batched RunState (jitted)
     cfg: Config
     compiled: dict  # batch size -> ahead-of-time compiled chunk
+    #: ``NamedSharding(mesh, P('seeds'))`` over the runner's devices, or None (one device:
+    #: the plain, unsharded path)
+    sharding: Any = None
+
+    @property
+    def n_devices(self) -> int:
+        return 1 if self.sharding is None else self.sharding.mesh.size
+
+    def padded_size(self, n: int) -> int:
+        """``n`` runs rounded up to a multiple of the device count."""
+        d = self.n_devices
+        return -(-n // d) * d
 
     def compile_for(self, state: RunState):
-        """The chunk compiled for this batch size (compiled once per size)."""
-        b = int(state.done.shape[0])
+        """The chunk compiled for this batch size (compiled once per size). Sharded, the
+        size is first padded to a multiple of the device count (as :func:`run_batch`
+        does), so ``compile_for(runner.init(keys))`` compiles the chunk that runs them."""
+        b = self.padded_size(int(state.done.shape[0]))
         if b not in self.compiled:
-            self.compiled[b] = self.chunk.lower(state, jnp.asarray(0, jnp.int32)).compile()
+            if self.sharding is None:
+                self.compiled[b] = self.chunk.lower(state, jnp.asarray(0, jnp.int32)).compile()
+            else:
+                spec = jax.tree.map(
+                    lambda x: jax.ShapeDtypeStruct((b, *x.shape[1:]), x.dtype,
+                                                   sharding=self.sharding), state)
+                self.compiled[b] = self.chunk.lower(spec, jnp.asarray(0, jnp.int32)).compile()
         return self.compiled[b]
 
 
-def make_runner(cfg: Config, params=None) -> Runner:
+def _devices(devices) -> list:
+    """``None``: all local devices; an int n: the first n local devices; else a list."""
+    local = jax.local_devices()
+    if devices is None:
+        return local
+    if isinstance(devices, int):
+        if not 1 <= devices <= len(local):
+            raise ValueError(f"devices={devices}: {len(local)} local device(s) present")
+        return local[:devices]
+    devices = list(devices)
+    if not devices:
+        raise ValueError("devices: an empty list")
+    return devices
+
+
+def make_runner(cfg: Config, params=None, devices=None) -> Runner:
     """The batched, jit-compiled protocol: ``init(keys)`` and ``chunk(state, i)``.
 
     ``params`` may be one env params (shared) or a batch of them (one per run, leading
-    axis = runs) when ``batched_params`` is used via :func:`make_runner_batched_params`."""
+    axis = runs) when ``batched_params`` is used via :func:`make_runner_batched_params`.
+
+    ``devices`` (None: all local devices; an int n: the first n local devices; or a list
+    of devices): with more than one, :func:`run_batch` pads the batch of runs to a
+    multiple of the device count and shards it over them along axis ``'seeds'``
+    (``NamedSharding(make_mesh((n,), ('seeds',)), P('seeds'))``); every run stays on one
+    device, so no run's result changes. With one device nothing is sharded."""
     validate(cfg)
     _, default = env_params(cfg)
     params = default if params is None else params
+    devs = _devices(devices)
     init = jax.jit(jax.vmap(lambda k: init_run(k, cfg, params)))
-    chunk = jax.jit(jax.vmap(lambda rs, i: _chunk(rs, i, cfg, params), in_axes=(0, None)),
-                    donate_argnums=0)
-    return Runner(init=init, chunk=chunk, cfg=cfg, compiled={})
+    body = jax.vmap(lambda rs, i: _chunk(rs, i, cfg, params), in_axes=(0, None))
+    if len(devs) == 1:
+        chunk = jax.jit(body, donate_argnums=0)
+        return Runner(init=init, chunk=chunk, cfg=cfg, compiled={})
+    mesh = jax.make_mesh((len(devs),), ("seeds",), devices=devs,
+                         axis_types=(jax.sharding.AxisType.Auto,))
+    sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("seeds"))
+    chunk = jax.jit(body, donate_argnums=0, out_shardings=sharding)
+    return Runner(init=init, chunk=chunk, cfg=cfg, compiled={}, sharding=sharding)
 
 
 def _take(tree, idx):
@@ -228,6 +276,26 @@ def _take(tree, idx):
 
 def _put(tree, idx, sub):
     return jax.tree.map(lambda x, y: x.at[idx].set(y), tree, sub)
+
+
+#: padding run j of a sharded batch has key ``fold_in(key_0, _PAD_FOLD - j)``: a derivation
+#: no real key (``fold_in(base, i)``) shares; it is never used, as padding runs start done
+_PAD_FOLD = 2**32 - 1
+
+
+def _pad(state: RunState, size: int) -> RunState:
+    """``state`` with ``size - n`` padding runs appended: copies of run 0 with their own
+    keys, marked done from the start (so every chunk masks them and they never step, and
+    they never keep the loop going); :func:`run_batch` drops them from its results."""
+    n = int(state.done.shape[0])
+    if size == n:
+        return state
+    rows = _take(state, np.zeros(size - n, np.int32))
+    j = jnp.arange(size - n, dtype=jnp.uint32)
+    rows = rows._replace(
+        key=jax.vmap(jax.random.fold_in)(rows.key, jnp.uint32(_PAD_FOLD) - j),
+        done=jnp.ones_like(rows.done))
+    return jax.tree.map(lambda a, b: jnp.concatenate([a, b]), state, rows)
 
 
 def run_batch(
@@ -246,8 +314,17 @@ def run_batch(
     With ``compact``, once at most a quarter of the runs in the working batch are still
     active, the active runs move to a batch a quarter the size (padded with finished runs,
     which are masked), so a long tail of slow runs does not pay for the finished ones.
-    A run's result does not depend on the batch it is in, so this changes no result."""
+    A run's result does not depend on the batch it is in, so this changes no result.
+
+    With a sharded runner (:func:`make_runner` over several devices) the batch is padded
+    to a multiple of the device count with runs that are done from the start, placed with
+    ``runner.sharding``, and every working batch stays a multiple of the device count;
+    ``on_chunk`` and the result see the real runs only, in the order of ``keys``."""
     state = runner.init(keys) if state is None else state
+    n_runs = int(state.done.shape[0])
+    sharding = runner.sharding
+    if sharding is not None:
+        state = jax.device_put(_pad(state, runner.padded_size(n_runs)), sharding)
     i = start_chunk
     p = runner.cfg.protocol
     max_chunks = -(-p.max_steps // p.chunk_steps)
@@ -259,20 +336,27 @@ def run_batch(
     cur = state
 
     def merged():
-        return cur if full is None else _put(full, idx, cur)
+        out = cur if full is None else _put(full, idx, cur)
+        if sharding is not None and out.done.shape[0] != n_runs:
+            out = jax.tree.map(lambda x: x[:n_runs], out)
+        return out
 
     while i < max_chunks:
         done = np.asarray(cur.done)
         if done.all():
             break
         if compact and idx.size >= 4 * min_batch and (~done).sum() <= idx.size // 4:
-            full = merged()
             active = idx[~done]
             size = max(min_batch, idx.size // 4)
             while size // 4 >= max(min_batch, active.size):
                 size //= 4
-            idx = np.concatenate([active, idx[done][: size - active.size]])
-            cur = _take(full, idx)
+            size = runner.padded_size(size)
+            if size < idx.size:
+                full = cur if full is None else _put(full, idx, cur)
+                idx = np.concatenate([active, idx[done][: size - active.size]])
+                cur = _take(full, idx)
+                if sharding is not None:
+                    cur = jax.device_put(cur, sharding)
         cur = runner.compile_for(cur)(cur, jnp.asarray(i, jnp.int32))
         i += 1
         if on_chunk is not None:

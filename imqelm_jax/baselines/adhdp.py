@@ -45,6 +45,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from imqelm_jax import motivation
 from imqelm_jax.agent import StepInfo
 from imqelm_jax.config import ConfigError, _check_int, _check_number
 
@@ -74,11 +75,27 @@ class ADHDPConfig:
     stuck_history: int = 6
     stuck_diff: int = 5
     solve_every: int = 64  # the protocol's block length (ADHDP learns every step)
+    # ELM-style ablation: keep both hidden layers at their random initial values and train
+    # only the output weights (tests whether the fixed random hidden layer limits learning)
+    freeze_hidden: bool = False
+    # the reward r(t): "failure" (Si & Wang: -1 on a fall, else 0) or "band" (the paper's
+    # §4.1 r_ex: 0 inside |theta| < 0.025 rad, else -1; -1 on a fall)
+    reward: str = "failure"
+    # the paper's eq. 6 on top: R = xi H(J(t)) + eta r, H of eq. 1 (xi = 0: plain)
+    xi: float = 0.0
+    eta: float = 1.0
+    lam: float = 1.0
+    intrinsic: bool = True  # False: xi is ignored (the plain-RL ablation of the same config)
 
 
 def validate(cfg: ADHDPConfig, prefix: str = "agent.") -> ADHDPConfig:
     p = prefix
     _check_int(p + "n_hidden", cfg.n_hidden, 1, 1024)
+    if cfg.reward not in ("failure", "band"):
+        raise ConfigError(f"{p}reward must be one of failure, band; got {cfg.reward!r}")
+    _check_number(p + "xi", cfg.xi, -10.0, 10.0)
+    _check_number(p + "eta", cfg.eta, -10.0, 10.0)
+    _check_number(p + "lam", cfg.lam, 0.0, 1e3, lo_open=True)
     _check_number(p + "gamma", cfg.gamma, 0.0, 1.0, lo_open=True)
     _check_number(p + "lr_initial", cfg.lr_initial, 0.0, 100.0)
     _check_number(p + "lr_final", cfg.lr_final, 0.0, 100.0)
@@ -191,6 +208,16 @@ def _sgd(params, grads, lr):
     return optax.apply_updates(params, updates)
 
 
+def _frozen(value_and_grad):
+    """The same loss with the hidden layer's gradient zeroed (ELM: W1 fixed)."""
+
+    def f(params):
+        loss, g = value_and_grad(params)
+        return loss, g._replace(w1=jnp.zeros_like(g.w1))
+
+    return f
+
+
 def _descend(value_and_grad, params, lr, tol, max_extra):
     """Gradient steps while the loss exceeds ``tol``, at most ``max_extra + 1`` of them (the
     released code's ``while (E > T & cyc <= N)``). Returns the params and the step count.
@@ -223,18 +250,27 @@ def observe(state: ADHDPState, obs, action, r_ex, next_obs, terminal, active,
             cfg: ADHDPConfig):
     """One step of Si & Wang's online learning for ``obs -> next_obs``; ``action`` and
     ``r_ex`` are not used (the critic sees the action net's continuous output)."""
-    del action, r_ex
+    del action
     f32 = jnp.float32
     x0 = scale(obs, cfg)
     j_start = critic_value(state.critic, x0, action_value(state.actor, x0))
     j_prev = jnp.where(state.new_trial, j_start, state.j_prev)
     n = state.trial_t + 1
     lr = learning_rate(n, cfg)
-    r = jnp.where(terminal, -1.0, 0.0).astype(f32)
+    if cfg.reward == "band":
+        r = jnp.where(terminal, -1.0, r_ex).astype(f32)
+    else:
+        r = jnp.where(terminal, -1.0, 0.0).astype(f32)
     x = scale(next_obs, cfg)
 
     # critic cycles at x(t): e_c = gamma J(t) - (J(t-1) - r(t)), through J(t), u fixed
     u = action_value(state.actor, x)
+    xi = cfg.xi if cfg.intrinsic else 0.0
+    if xi != 0.0:  # eq. 6 with eq. 1 on the evaluation of the state reached
+        h = motivation.orientation(critic_value(state.critic, x, u), cfg.lam)
+        r = motivation.reward(h, r, xi, cfg.eta)
+    else:
+        r = cfg.eta * r
     target = j_prev - r
 
     def e_c(critic):
@@ -242,6 +278,8 @@ def observe(state: ADHDPState, obs, action, r_ex, next_obs, terminal, active,
 
     c_grad = jax.value_and_grad(lambda c: 0.5 * e_c(c) ** 2)  # noqa: E731
     e0 = e_c(state.critic)
+    if cfg.freeze_hidden:
+        c_grad = _frozen(c_grad)
     critic, c_cycles = _descend(c_grad, state.critic, lr, cfg.critic_tol, cfg.n_critic)
     critic = Net(_limit(critic.w1, cfg.critic_weight_clip),
                  _limit(critic.w2, cfg.critic_weight_clip))
@@ -249,6 +287,8 @@ def observe(state: ADHDPState, obs, action, r_ex, next_obs, terminal, active,
     # action cycles at x(t): e_a = J(x, u(x)) - U_c with U_c = 0, through the critic
     a_grad = jax.value_and_grad(
         lambda a: 0.5 * critic_value(critic, x, action_value(a, x)) ** 2)
+    if cfg.freeze_hidden:
+        a_grad = _frozen(a_grad)
     actor, a_cycles = _descend(a_grad, state.actor, lr, cfg.action_tol, cfg.n_action)
     j_new = critic_value(critic, x, action_value(actor, x))
 

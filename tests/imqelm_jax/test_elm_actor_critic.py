@@ -1,0 +1,46 @@
+"""The actor-critic reading of IM-Q-ELM (algorithms im-elm-ac / elm-ac)."""
+
+from dataclasses import replace
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from imqelm_jax import config as C
+from imqelm_jax import protocol as P
+
+
+def _cfg(algo, **proto):
+    cfg = C.for_algo(C.preset("paper"), algo)
+    return replace(cfg, protocol=replace(cfg.protocol, chunk_steps=256, **proto))
+
+
+def test_reading_stays_within_the_paper_structure():
+    im, plain = _cfg("im-elm-ac").agent, _cfg("elm-ac").agent
+    for a in (im, plain):
+        assert (a.n_hidden, a.gamma, a.reward, a.freeze_hidden) == (8, 0.86, "band", True)
+    assert im.intrinsic and im.xi > 0 and not plain.intrinsic
+    assert replace(im, intrinsic=False) == plain
+
+
+def test_hidden_layers_stay_fixed_and_output_weights_learn():
+    cfg = _cfg("im-elm-ac", max_failures=3, success_steps=500)
+    runner = P.make_runner(cfg)
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    start = runner.init(keys)
+    end = P.run_batch(runner, keys)
+    for net in ("actor", "critic"):
+        np.testing.assert_array_equal(getattr(start.agent, net).w1, getattr(end.agent, net).w1)
+        assert not np.allclose(getattr(start.agent, net).w2, getattr(end.agent, net).w2)
+
+
+def test_learning_regression():
+    cfg = _cfg("elm-ac", max_failures=25, success_steps=3000, max_steps=200_000)
+    base = jax.random.PRNGKey(3)
+    keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(8))
+    s = P.summarize_runs(P.run_batch(P.make_runner(cfg), keys), cfg, 0.01)
+    tl = s["trial_lengths"].astype(float)
+    tl[tl < 0] = np.nan
+    best, early = np.nanmax(tl, axis=1), np.nanmean(tl[:, :3])
+    # learning is all-or-nothing per run: some runs take off within the budget
+    assert np.mean(best) > 5 * early and np.sum(best > 10 * early) >= 2, (early, best)

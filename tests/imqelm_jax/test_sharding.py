@@ -1,0 +1,111 @@
+"""The batch of runs sharded over several devices (``make_runner(..., devices=4)``): padded
+to a multiple of the device count, placed with ``NamedSharding(mesh, P('seeds'))``, every
+working batch a multiple of 4, and the padding dropped from the results. JAX fixes its
+device count when it starts, so the runs happen in one subprocess with 4 host devices.
+
+Bit-for-bit equality with one device does NOT hold with the current agent on XLA:CPU (the
+last test, a strict xfail): the compiled kernels depend on the per-device batch shape
+(a vmapped ``h.T @ h`` alone rounds differently at batch 1 than at batch 2 or more), the
+float32 Gram matrices and ELM weights differ in the last bits from the first chunk on, and
+the closed loop amplifies that into different failure counts. See docs/scaling.md."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from imqelm_jax import config as C
+
+ROOT = Path(__file__).resolve().parents[2]
+FIELDS = ("failures", "steps", "trial_lengths", "success", "beta")
+
+SCRIPT = textwrap.dedent("""
+    import json, sys
+    import jax, jax.numpy as jnp, numpy as np
+    from imqelm_jax import config as C, protocol as P
+
+    assert jax.device_count() == 4, jax.devices()
+    cfg = C.from_dict(json.loads(sys.argv[1]))
+    base = jax.random.PRNGKey(7)
+    keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(6))  # 6: not 4k
+    out = {}
+    runners = {1: P.make_runner(cfg, devices=1), 4: P.make_runner(cfg, devices=4)}
+    # min_batch=1: the sharded batch (6 runs padded to 8) also compacts, to 4
+    for name, devices, min_batch in (("one", 1, 16), ("four", 4, 1), ("four_again", 4, 1)):
+        runner = runners[devices]
+        seen = []
+        def on_chunk(st, i, seen=seen):
+            seen.append(int(st.done.shape[0]))
+        st = P.run_batch(runner, keys, min_batch=min_batch, on_chunk=on_chunk)
+        s = P.summarize_runs(st, cfg, 0.01)
+        r = {k: np.asarray(s[k]).tolist()
+             for k in ("failures", "steps", "trial_lengths", "success", "done")}
+        r["beta"] = np.asarray(st.agent.q.beta).view(np.uint32).tolist()
+        r["sizes"] = sorted(runner.compiled)
+        r["seen"] = sorted(set(seen))
+        r["n_devices"] = runner.n_devices
+        out[name] = r
+    runner = runners[4]
+    padded = jax.device_put(P._pad(runner.init(keys), 8), runner.sharding)
+    out["pad_done"] = np.asarray(padded.done).tolist()
+    stepped = runner.compile_for(padded)(padded, jnp.asarray(0, jnp.int32))
+    out["chunk_out_devices"] = len(stepped.done.sharding.device_set)
+    out["chunk_out_spec"] = str(stepped.done.sharding.spec)
+    out["chunk_out_beta_devices"] = len(stepped.agent.q.beta.sharding.device_set)
+    print("RESULT" + json.dumps(out))
+""")
+
+
+@pytest.fixture(scope="module")
+def sharded():
+    # conftest's small_cfg (function-scoped, so rebuilt here for a module-scoped run), with
+    # runs that end at different times, so that the sharded working batch shrinks
+    cfg = C.preset("paper")
+    cfg = replace(
+        cfg,
+        agent=replace(cfg.agent, replay_size=256, solve_every=64),
+        protocol=replace(cfg.protocol, success_steps=300, max_failures=60, chunk_steps=256,
+                         trace_steps=64, max_steps=20_000),
+    )
+    env = dict(os.environ, JAX_NUM_CPU_DEVICES="4", JAX_PLATFORMS="cpu",
+               XLA_FLAGS=(os.environ.get("XLA_FLAGS", "")
+                          + " --xla_force_host_platform_device_count=4").strip())
+    proc = subprocess.run([sys.executable, "-c", SCRIPT, json.dumps(C.to_dict(cfg))],
+                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    line = [x for x in proc.stdout.splitlines() if x.startswith("RESULT")][-1]
+    return json.loads(line[len("RESULT"):])
+
+
+def test_sharded_batch_is_padded_placed_and_compacted_in_multiples_of_4(sharded):
+    one, four = sharded["one"], sharded["four"]
+    assert one["n_devices"] == 1 and four["n_devices"] == 4
+    assert one["sizes"] == [6]  # the single-device path: no padding
+    assert four["sizes"] == [4, 8], four["sizes"]  # padded to 8, compacted to 4
+    assert sharded["pad_done"] == [False] * 6 + [True] * 2  # padding starts done
+    assert sharded["chunk_out_devices"] == 4 and "seeds" in sharded["chunk_out_spec"]
+    assert sharded["chunk_out_beta_devices"] == 4
+    assert four["seen"] == [6] and one["seen"] == [6]  # the callback sees the real runs
+    for r in (one, four):
+        assert len(r["failures"]) == 6 and all(r["done"])
+
+
+def test_sharded_runs_are_reproducible(sharded):
+    for k in FIELDS:
+        np.testing.assert_array_equal(np.asarray(sharded["four"][k]),
+                                      np.asarray(sharded["four_again"][k]), err_msg=k)
+
+
+@pytest.mark.xfail(strict=True, reason="XLA:CPU kernels depend on the per-device batch "
+                   "shape: float32 ELM weights differ in the last bits from chunk 0, and "
+                   "the closed loop amplifies it (see the module docstring)")
+def test_sharded_over_4_devices_matches_1_device_bit_for_bit(sharded):
+    for k in FIELDS:
+        np.testing.assert_array_equal(np.asarray(sharded["one"][k]),
+                                      np.asarray(sharded["four"][k]), err_msg=k)
