@@ -83,6 +83,33 @@ def run_variant(name: str, n_seeds: int, seed: int, env: str, progress: bool, ex
     return out
 
 
+def variant_from_sweep(results: dict, name: str):
+    """The variant ``name`` (one of ALGO_PAIRS) from a sweep's results.json that ran both
+    algorithms of its pair with the default config on the same seeds: the same computation
+    as :func:`run_variant`, without running it twice."""
+    from imqelm_jax import stats
+
+    algos = results["algorithms"]
+    out = {"description": VARIANTS[name][0], "overrides": {}, "algorithms": {},
+           "from_sweep": True}
+    per = {}
+    for algo, label in zip(ALGO_PAIRS[name], ("im-q-elm", "q-elm"), strict=True):
+        r = dict(algos[algo])
+        pr = {k: np.asarray(v) for k, v in r.pop("per_run").items()}
+        tl = pr["trial_lengths"].astype(float)
+        tl[tl < 0] = np.nan
+        r["mean_trial_length"] = float(np.nanmean(tl))
+        r["algorithm"] = algo
+        out["algorithms"][label] = r
+        per[label] = pr
+    cap = algos[ALGO_PAIRS[name][0]]["max_failures"] + 1
+    a, b = per["im-q-elm"], per["q-elm"]
+    out["im_minus_plain"] = stats.paired_difference(
+        a["success"], b["success"], np.where(a["success"], a["failures"], cap),
+        np.where(b["success"], b["failures"], cap))
+    return out
+
+
 def _fmt(x, d=1):
     return "-" if x is None or not np.isfinite(x) else f"{x:.{d}f}"
 
@@ -133,9 +160,24 @@ def main(argv=None) -> int:
     ap.add_argument("--render", metavar="STUDY_JSON",
                     help="only rewrite --doc from a (possibly partial) study.json")
     ap.add_argument("--quiet", action="store_true")
+    ap.add_argument("--from-sweep", metavar="SWEEP_DIR",
+                    help="add the actor-critic variants from a default sweep's results.json "
+                         "(same seeds and config) to OUT/study.json and rewrite --doc")
     ap.add_argument("--append", action="store_true",
                     help="keep the variants already in OUT/study.json")
     args = ap.parse_args(argv)
+    if args.from_sweep:
+        import json
+
+        res = json.loads((Path(args.from_sweep) / "results.json").read_text())
+        out = Path(args.out).absolute()
+        d = json.loads((out / "study.json").read_text())
+        for v in ALGO_PAIRS:
+            if all(a in res["algorithms"] for a in ALGO_PAIRS[v]) and res["n_runs"] == d["n_seeds"]:
+                d["variants"][v] = variant_from_sweep(res, v)
+        write_json(out / "study.json", d)
+        Path(args.doc).write_text(markdown(d["variants"], d["n_seeds"], d["env"]))
+        return 0
     if args.render:
         import json
 

@@ -40,6 +40,8 @@ class UsageError(Exception):
 #: Brax PPO is not a protocol algorithm (it trains from many parallel envs, not one robot);
 #: it runs through benchmarks.ppo and reports env steps and wall time to a 15000-step policy
 PPO = "brax-ppo"
+#: (IM on, IM off) pairs compared on the same seeds
+IM_PAIRS = (("im-q-elm", "q-elm"), ("im-elm-ac", "elm-ac"))
 
 
 def parse_args(argv):
@@ -399,13 +401,14 @@ def main(argv=None) -> int:
         summary["max_failures"] = cfg.protocol.max_failures
         per_runs[name] = per_run
         doc["algorithms"][name] = {**summary, "per_run": per_run}
-        if "im-q-elm" in per_runs and "q-elm" in per_runs:
-            a, b = per_runs["im-q-elm"], per_runs["q-elm"]
-            cap = cfg.protocol.max_failures + 1
-            doc["comparisons"]["im-q-elm minus q-elm"] = stats.paired_difference(
-                a["success"], b["success"],
-                np.where(a["success"], a["failures"], cap),
-                np.where(b["success"], b["failures"], cap))
+        for im, plain in IM_PAIRS:
+            if im in per_runs and plain in per_runs:
+                a, b = per_runs[im], per_runs[plain]
+                cap = cfg.protocol.max_failures + 1
+                doc["comparisons"][f"{im} minus {plain}"] = stats.paired_difference(
+                    a["success"], b["success"],
+                    np.where(a["success"], a["failures"], cap),
+                    np.where(b["success"], b["failures"], cap))
         write_json(out / "results.json", doc)
 
     if args.run_ppo:

@@ -6,7 +6,8 @@ import pytest
 from benchmarks import sweep
 from imqelm_jax import checkpoint
 
-SMALL = ["--seeds", "4", "--set", "protocol.max_failures=40", "--set", "protocol.success_steps=300",
+SMALL = ["--seeds", "4", "--algos", "im-q-elm,q-elm", "--set", "protocol.max_failures=40",
+         "--set", "protocol.success_steps=300",
          "--set", "protocol.chunk_steps=256", "--set", "agent.replay_size=256", "--quiet",
          "--no-figures", "--checkpoint-every", "1"]
 

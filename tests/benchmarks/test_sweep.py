@@ -6,7 +6,8 @@ import pytest
 
 from benchmarks import sweep
 
-SMALL = ["--seeds", "3", "--set", "protocol.max_failures=3", "--set", "protocol.success_steps=200",
+SMALL = ["--seeds", "3", "--algos", "im-q-elm,q-elm", "--set", "protocol.max_failures=3",
+         "--set", "protocol.success_steps=200",
          "--set", "protocol.chunk_steps=256", "--set", "agent.replay_size=256", "--quiet"]
 
 

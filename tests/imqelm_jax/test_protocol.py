@@ -20,6 +20,9 @@ def _run(cfg, idx):
 
 
 def test_run_result_does_not_depend_on_batch_size_or_position(small_cfg):
+    # Holds here, but not in general at the last bit: XLA:CPU rounds batched float32 ops
+    # differently for different batch shapes, and the learning amplifies that (see
+    # docs/scaling.md and the README); the random streams themselves are batch-independent.
     full, st_full = _run(small_cfg, [0, 1, 2, 3])
     part, st_part = _run(small_cfg, [3, 1])
     for k in ("failures", "steps", "trial_lengths", "success"):

@@ -103,9 +103,17 @@ def test_sharded_runs_are_reproducible(sharded):
 
 
 @pytest.mark.xfail(strict=True, reason="XLA:CPU kernels depend on the per-device batch "
-                   "shape: float32 ELM weights differ in the last bits from chunk 0, and "
-                   "the closed loop amplifies it (see the module docstring)")
+                   "shape and on the partitioned program: float32 ELM weights differ in the "
+                   "last bits from chunk 0, and the closed loop amplifies it (module docstring)")
 def test_sharded_over_4_devices_matches_1_device_bit_for_bit(sharded):
     for k in FIELDS:
         np.testing.assert_array_equal(np.asarray(sharded["one"][k]),
                                       np.asarray(sharded["four"][k]), err_msg=k)
+
+
+@pytest.mark.parametrize("value", ["0", "99", "two"])
+def test_sweep_rejects_a_bad_device_count(value, capsys):
+    from benchmarks import sweep
+
+    assert sweep.main(["--devices", value, "--seeds", "2", "--quiet", "--no-figures"]) == 2
+    assert "--devices must be an integer" in capsys.readouterr().err
