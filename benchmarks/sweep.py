@@ -74,6 +74,8 @@ def parse_args(argv):
                          "(0: only at the end)")
     ap.add_argument("--resume", metavar="DIR",
                     help="continue the interrupted sweep in DIR (same options as before)")
+    ap.add_argument("--force", action="store_true",
+                    help="replace the checkpoints of an earlier sweep in --out")
     return ap.parse_args(argv)
 
 
@@ -148,7 +150,7 @@ def _check_env_overrides(cfg):
 
 
 def run_algo(cfg, n_runs: int, seed: int, progress: bool = True, ckpt_dir: Path | None = None,
-             ckpt_every: int = 0, stop_after: int | None = None, devices=None):
+             ckpt_every: int = 0, stop_after: int | None = None, resume: bool = True, devices=None):
     """One algorithm over ``n_runs`` seeds. Returns (summary dict, per-run dict, state).
 
     ``devices`` (None: all local devices; an int n: the first n) is passed to
@@ -174,7 +176,7 @@ def run_algo(cfg, n_runs: int, seed: int, progress: bool = True, ckpt_dir: Path 
     compile_s = time.perf_counter() - t0
     meta = {"config": C.to_dict(cfg), "seed": seed, "n_runs": n_runs}
     start = 0
-    if ckpt_dir is not None and checkpoint.latest(ckpt_dir) is not None:
+    if resume and ckpt_dir is not None and checkpoint.latest(ckpt_dir) is not None:
         state, start, old = checkpoint.restore(ckpt_dir, state)
         if old.get("config") != json.loads(json.dumps(meta["config"])) or \
                 old.get("seed") != seed or old.get("n_runs") != n_runs:
@@ -375,6 +377,18 @@ def main(argv=None) -> int:
     }
     per_runs = {}
     from imqelm_jax.checkpoint import CheckpointError
+
+    if not args.resume:
+        stale = [n for n in cfgs if (out / "checkpoints" / n).exists()]
+        if stale and not args.force:
+            print(f"error: {out / 'checkpoints'} holds checkpoints of an earlier sweep "
+                  f"({', '.join(stale)}); use --resume {out} to continue it, --force to "
+                  "replace it, or another --out", file=sys.stderr)
+            return 2
+        for n in stale:
+            import shutil
+
+            shutil.rmtree(out / "checkpoints" / n)
 
     for name, cfg in cfgs.items():
         old = previous.get(name)

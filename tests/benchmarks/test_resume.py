@@ -45,3 +45,9 @@ def test_foreign_checkpoint_folder_is_a_clear_error(tmp_path):
     (tmp_path / "0" / "junk").write_text("not a checkpoint")
     with pytest.raises(checkpoint.CheckpointError, match=str(tmp_path)):
         checkpoint.restore(tmp_path, {"x": np.zeros(2)})
+
+
+def test_earlier_checkpoints_are_not_overwritten_without_force(tmp_path):
+    assert sweep.main(SMALL + ["--out", str(tmp_path)]) == 0
+    assert sweep.main(SMALL + ["--out", str(tmp_path)]) == 2
+    assert sweep.main(SMALL + ["--out", str(tmp_path), "--force"]) == 0
