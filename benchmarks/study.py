@@ -21,15 +21,35 @@ from pathlib import Path
 
 import numpy as np
 
-# name -> (what it is, overrides of the paper preset, env overrides); a variant whose name
-# is in ALGO_PAIRS runs that (IM on, IM off) pair of algorithms instead of im-q-elm / q-elm
-ALGO_PAIRS = {"elm-actor-critic": ("im-elm-ac", "elm-ac")}
+# name -> (what it is, config overrides, env overrides). A variant whose name is in
+# ALGO_PAIRS is the actor-critic reading: overrides of the "paper" preset, run as the
+# (im-elm-ac, elm-ac) pair; every other variant overrides the "q-reading" preset and runs
+# im-q-elm / q-elm
+_AC = ("im-elm-ac", "elm-ac")
+ALGO_PAIRS = {n: _AC for n in ("paper", "elm-ac-no-restart", "elm-ac-init1",
+                                "elm-ac-init1-no-restart", "elm-ac-restart-d5",
+                                "elm-ac-redraw-every-6")}
 VARIANTS: dict[str, tuple[str, dict, dict]] = {
-    "elm-actor-critic": ("actor-critic reading: action ELM Net(4,8,1) acts (sign), evaluation "
-                         "ELM Net(5,8,1) J(s,u) by the eq. 4 TD error, fixed random hidden "
-                         "layers, output weights by gradient steps, gamma 0.86, band reward",
-                         {}, {}),
-    "paper": ("paper preset: FQI, Q = V + aF, 8 units, bang-bang, tau 0.05", {}, {}),
+    "paper": ("the paper preset: actor-critic reading (action ELM Net(4,8,1) acts by its "
+              "sign, evaluation ELM Net(5,8,1) J(s,u) by the eq. 4 TD error, fixed random "
+              "hidden layers U[-2, 2], output weights by gradient steps, gamma 0.86, band "
+              "reward), both ELMs re-drawn when the last 6 trials' lengths lie within 100 "
+              "steps", {}, {}),
+    "elm-ac-no-restart": ("the paper preset without re-drawing (one random hidden layer "
+                          "per run)", {"agent.reinit_when_stuck": False}, {}),
+    "elm-ac-init1": ("the paper preset with hidden weights U[-1, 1] (Si & Wang's range)",
+                     {"agent.init_range": 1.0}, {}),
+    "elm-ac-init1-no-restart": ("hidden weights U[-1, 1], no re-drawing (the first "
+                                "actor-critic reading)",
+                                {"agent.init_range": 1.0, "agent.reinit_when_stuck": False},
+                                {}),
+    "elm-ac-restart-d5": ("re-drawn when the last 6 trials lie within 5 steps (Si & Wang's "
+                          "released rule)", {"agent.stuck_diff": 5}, {}),
+    "elm-ac-redraw-every-6": ("control: re-drawn after every fall once 6 trials are in "
+                              "(random search over ELMs, learning within a trial only)",
+                              {"agent.stuck_diff": 1_000_000}, {}),
+    "q-reading": ("Q reading (q-reading preset): FQI, Q = V + aF, 8 units, bang-bang, "
+                  "tau 0.05", {}, {}),
     "solver-online": ("online RLS (OS-ELM) toward the eq. 7 target each step",
                       {"agent.solver": "online"}, {}),
     "solver-lstdq": ("LSTD-Q fixed point instead of FQI sweeps",
@@ -54,18 +74,27 @@ VARIANTS: dict[str, tuple[str, dict, dict]] = {
 }
 
 
+#: the variants a default sweep runs (no overrides), which --from-sweep takes from it
+FROM_SWEEP = ("paper", "q-reading")
+
+
+def pair_of(name: str) -> tuple[str, str]:
+    """The (IM on, IM off) algorithms of a variant."""
+    return ALGO_PAIRS.get(name, ("im-q-elm", "q-elm"))
+
+
 def run_variant(name: str, n_seeds: int, seed: int, env: str, progress: bool, extra: dict):
     from benchmarks.sweep import run_algo
     from imqelm_jax import config as C
     from imqelm_jax import stats
 
     _, overrides, env_over = VARIANTS[name]
-    base = replace(C.preset("paper"), env=env)
+    base = replace(C.preset("paper" if name in ALGO_PAIRS else "q-reading"), env=env)
     base = C.with_overrides(base, {**overrides, **extra})
     base = replace(base, env_overrides=tuple(env_over.items()))
     out = {"description": VARIANTS[name][0], "overrides": overrides, "algorithms": {}}
     per = {}
-    pair = ALGO_PAIRS.get(name, ("im-q-elm", "q-elm"))
+    pair = pair_of(name)
     for algo, label in zip(pair, ("im-q-elm", "q-elm"), strict=True):
         cfg = C.validate(C.for_algo(base, algo))
         summary, per_run, _ = run_algo(cfg, n_seeds, seed, progress=progress)
@@ -84,7 +113,7 @@ def run_variant(name: str, n_seeds: int, seed: int, env: str, progress: bool, ex
 
 
 def variant_from_sweep(results: dict, name: str):
-    """The variant ``name`` (one of ALGO_PAIRS) from a sweep's results.json that ran both
+    """The variant ``name`` (one of FROM_SWEEP) from a sweep's results.json that ran both
     algorithms of its pair with the default config on the same seeds: the same computation
     as :func:`run_variant`, without running it twice."""
     from imqelm_jax import stats
@@ -93,7 +122,7 @@ def variant_from_sweep(results: dict, name: str):
     out = {"description": VARIANTS[name][0], "overrides": {}, "algorithms": {},
            "from_sweep": True}
     per = {}
-    for algo, label in zip(ALGO_PAIRS[name], ("im-q-elm", "q-elm"), strict=True):
+    for algo, label in zip(pair_of(name), ("im-q-elm", "q-elm"), strict=True):
         r = dict(algos[algo])
         pr = {k: np.asarray(v) for k, v in r.pop("per_run").items()}
         tl = pr["trial_lengths"].astype(float)
@@ -102,7 +131,7 @@ def variant_from_sweep(results: dict, name: str):
         r["algorithm"] = algo
         out["algorithms"][label] = r
         per[label] = pr
-    cap = algos[ALGO_PAIRS[name][0]]["max_failures"] + 1
+    cap = algos[pair_of(name)[0]]["max_failures"] + 1
     a, b = per["im-q-elm"], per["q-elm"]
     out["im_minus_plain"] = stats.paired_difference(
         a["success"], b["success"], np.where(a["success"], a["failures"], cap),
@@ -119,9 +148,10 @@ def markdown(results: dict, n_seeds: int, env: str) -> str:
         "# Learning study: the paper's open choices, measured",
         "",
         f"Generated by `python -m benchmarks.study --seeds {n_seeds} --env {env}`; every "
-        "number comes from the runs (see `study.json`). Each variant is the paper preset "
-        "with the overrides shown; IM = im-q-elm, plain = q-elm (xi = 0), same seeds "
-        "(for elm-actor-critic: im-elm-ac and elm-ac). "
+        "number comes from the runs (see `study.json`). The actor-critic variants (paper, "
+        "elm-ac-*) are the paper preset with the overrides shown, IM = im-elm-ac, plain = "
+        "elm-ac (xi = 0); the others are the q-reading preset with the overrides shown, "
+        "IM = im-q-elm, plain = q-elm; same seeds throughout. "
         "Failures and balance time are over successful runs; CI = 95 % bootstrap interval.",
         "",
         "| variant | what it is | IM success | IM fails median [CI] | IM balance s | "
@@ -161,8 +191,9 @@ def main(argv=None) -> int:
                     help="only rewrite --doc from a (possibly partial) study.json")
     ap.add_argument("--quiet", action="store_true")
     ap.add_argument("--from-sweep", metavar="SWEEP_DIR",
-                    help="add the actor-critic variants from a default sweep's results.json "
-                         "(same seeds and config) to OUT/study.json and rewrite --doc")
+                    help="add the variants a default sweep ran (paper, q-reading) from its "
+                         "results.json (same seeds and config) to OUT/study.json and rewrite "
+                         "--doc")
     ap.add_argument("--append", action="store_true",
                     help="keep the variants already in OUT/study.json")
     args = ap.parse_args(argv)
@@ -172,8 +203,8 @@ def main(argv=None) -> int:
         res = json.loads((Path(args.from_sweep) / "results.json").read_text())
         out = Path(args.out).absolute()
         d = json.loads((out / "study.json").read_text())
-        for v in ALGO_PAIRS:
-            if all(a in res["algorithms"] for a in ALGO_PAIRS[v]) and res["n_runs"] == d["n_seeds"]:
+        for v in FROM_SWEEP:
+            if all(a in res["algorithms"] for a in pair_of(v)) and res["n_runs"] == d["n_seeds"]:
                 d["variants"][v] = variant_from_sweep(res, v)
         write_json(out / "study.json", d)
         Path(args.doc).write_text(markdown(d["variants"], d["n_seeds"], d["env"]))
@@ -198,10 +229,9 @@ def main(argv=None) -> int:
                                  + ", ".join(VARIANTS))
         extra = dict(s.split("=", 1) for s in args.set)
         for v in names:  # validate every variant before running any
-            if v in ALGO_PAIRS:
-                continue
             _, o, _ = VARIANTS[v]
-            C.validate(C.with_overrides(replace(C.preset("paper"), env=args.env), {**o, **extra}))
+            base = C.preset("paper" if v in ALGO_PAIRS else "q-reading")
+            C.validate(C.with_overrides(replace(base, env=args.env), {**o, **extra}))
     except (C.ConfigError, UsageError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -1,9 +1,10 @@
 """The main job: the paper's Table 2 protocol for IM-Q-ELM and its plain-RL ablation over
 many seeds, as one batched job per algorithm.
 
-    python -m benchmarks.sweep                      # 256 seeds, im-q-elm and q-elm, robot
+    python -m benchmarks.sweep       # robot, 256 seeds: im-elm-ac, elm-ac, im-q-elm, q-elm
     python -m benchmarks.sweep --env cartpole --seeds 64 --out results/cartpole
     python -m benchmarks.sweep --set agent.xi=0.2 --set protocol.max_failures=50
+    python -m benchmarks.sweep --check --algos all  # validate, print the configs, run nothing
 
 Writes ``<out>/results.json`` (updated after each algorithm, so an interrupted sweep keeps
 what finished) and prints a Table-2-style table beside the paper's published rows.
@@ -37,11 +38,17 @@ class UsageError(Exception):
     pass
 
 
+class _Parser(argparse.ArgumentParser):
+    # argparse would print the usage block and exit; one line and status 2 from main instead
+    def error(self, message):
+        raise UsageError(message)
+
+
 #: Brax PPO is not a protocol algorithm (it trains from many parallel envs, not one robot);
 #: it runs through benchmarks.ppo and reports env steps and wall time to a 15000-step policy
 PPO = "brax-ppo"
 #: (IM on, IM off) pairs compared on the same seeds
-IM_PAIRS = (("im-q-elm", "q-elm"), ("im-elm-ac", "elm-ac"))
+IM_PAIRS = (("im-elm-ac", "elm-ac"), ("im-q-elm", "q-elm"))
 
 
 def parse_args(argv):
@@ -49,11 +56,11 @@ def parse_args(argv):
 
     ALGOS = algo_names()
 
-    ap = argparse.ArgumentParser(prog="python -m benchmarks.sweep", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = _Parser(prog="python -m benchmarks.sweep", description=__doc__,
+                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--env", default="twip", help="environment name (twip, cartpole)")
     ap.add_argument("--seeds", default="256", help="number of runs per algorithm (>= 1)")
-    ap.add_argument("--algos", default="im-q-elm,q-elm,im-elm-ac,elm-ac",
+    ap.add_argument("--algos", default="im-elm-ac,elm-ac,im-q-elm,q-elm",
                     help=f"comma-separated algorithms, or 'all' ({', '.join(ALGOS)})")
     ap.add_argument("--preset", default="paper", help=f"config preset ({', '.join(PRESETS)})")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
@@ -76,6 +83,9 @@ def parse_args(argv):
                     help="continue the interrupted sweep in DIR (same options as before)")
     ap.add_argument("--force", action="store_true",
                     help="replace the checkpoints of an earlier sweep in --out")
+    ap.add_argument("--check", action="store_true",
+                    help="validate every option, print the resolved configs as JSON and exit "
+                         "(runs nothing, writes nothing)")
     return ap.parse_args(argv)
 
 
@@ -91,10 +101,15 @@ def _positive_int(name, text, lo=1, hi=1_000_000):
 
 def build_configs(args):
     """CLI arguments -> {algo: Config}, validated (raises ConfigError / UsageError)."""
+    import envs
     from imqelm_jax import config as C
 
     n = _positive_int("--seeds", args.seeds)
     _positive_int("--seed", args.seed, 0, 2**31 - 1)
+    # checked even when brax-ppo is not in --algos: a typo should not wait for a later sweep
+    _positive_int("--ppo-seeds", args.ppo_seeds, 1, 1000)
+    # first, so that a brax-ppo-only sweep (no protocol config to validate) checks it too
+    C._check_choice("env", args.env, envs.names())
     base = C.preset(args.preset)
     base = replace(base, env=args.env)
     overrides = {}
@@ -114,7 +129,7 @@ def build_configs(args):
         try:
             env_over.append((k.strip(), float(v)))
         except ValueError:
-            raise UsageError(f"--env-set {k.strip()} must be a number, got {v!r}") from None
+            raise UsageError(f"--env-set {k.strip()!r} must be a number, got {v!r}") from None
     base = replace(base, env_overrides=tuple(env_over))
     algos = (list(C.algo_names()) + [PPO] if args.algos == "all"
              else [a.strip() for a in args.algos.split(",")])
@@ -122,7 +137,6 @@ def build_configs(args):
         raise UsageError("--algos must name at least one algorithm")
     args.run_ppo = PPO in algos
     if args.run_ppo:
-        _positive_int("--ppo-seeds", args.ppo_seeds, 1, 1000)
         algos = [a for a in algos if a != PPO]
     cfgs, used = {}, set()
     for a in algos:
@@ -133,25 +147,121 @@ def build_configs(args):
         used |= set(mine)
         cfgs[a] = C.validate(C.with_overrides(cfg, mine))
     unused = set(agent_over) - used
+    if unused and not algos:
+        raise UsageError(f"--set {min(unused)!r}: {PPO} takes no agent.* fields")
     if unused:
         C.with_overrides(C.for_algo(base, algos[0]), {min(unused): agent_over[min(unused)]})
+    C.validate_protocol(base.protocol)  # again for a brax-ppo-only sweep
     _check_env_overrides(base)
+    # main needs the env's config even when only brax-ppo runs
+    args.base_cfg = base
     return n, cfgs
 
 
 def _check_env_overrides(cfg):
-    import envs
     from imqelm_jax import config as C
 
-    params = envs.make(cfg.env).default_params()
-    static = {"substeps"}
-    C.validate_env_overrides(cfg.env, cfg.env_overrides,
-                             set(params.__dataclass_fields__) - static)
+    C.validate_env_overrides(cfg.env, cfg.env_overrides, C.env_param_names(cfg.env))
+
+
+def _folder(option: str, text: str) -> Path:
+    if not text.strip():
+        raise UsageError(f"{option} must name a folder, got {text!r}")
+    path = Path(text).absolute()
+    # pathlib's exists() answers False for these instead of raising; mkdir would raise
+    try:
+        if "\0" in text:
+            raise ValueError("embedded null byte")
+        os.fsencode(path)
+    except ValueError as e:  # UnicodeEncodeError too: a lone surrogate
+        raise UsageError(f"{option} {text!r} is not a usable path: {e}") from None
+    return path
+
+
+def check_run_options(args, cfgs: dict, n_runs: int):
+    """The options that say where and how the sweep runs, checked without writing anything:
+    returns (checkpoint_every, devices, out folder, results of the interrupted sweep by
+    algorithm, their configs); raises UsageError naming the option."""
+    import jax
+
+    from imqelm_jax import checkpoint
+    from imqelm_jax import config as C
+
+    every = _positive_int("--checkpoint-every", args.checkpoint_every, 0, 10**6)
+    devices = (None if args.devices == "all" else
+               _positive_int("--devices", args.devices, 1, len(jax.local_devices())))
+    previous, previous_cfgs = {}, {}
+    if args.resume is None:
+        out = _folder("--out", args.out)
+        if out.exists() and not out.is_dir():
+            raise UsageError(f"--out {args.out!r} exists and is not a folder")
+        stale = [n for n in cfgs if (out / "checkpoints" / n).exists()]
+        if stale and not args.force:
+            raise UsageError(f"{out / 'checkpoints'} holds checkpoints of an earlier sweep "
+                             f"({', '.join(stale)}); use --resume {out} to continue it, "
+                             "--force to replace it, or another --out")
+        return every, devices, out, previous, previous_cfgs
+    # a typo in --resume must not start a whole new sweep somewhere else
+    out = _folder("--resume", args.resume)
+    if not out.is_dir():
+        raise UsageError(f"--resume {args.resume!r} is not a folder (give the --out of the "
+                         "interrupted sweep)")
+    try:
+        old_doc = json.loads((out / "results.json").read_text())
+        previous, previous_cfgs = old_doc["algorithms"], old_doc["configs"]
+        if not (isinstance(previous, dict) and isinstance(previous_cfgs, dict)):
+            raise TypeError
+    except FileNotFoundError:
+        pass  # killed before its first algorithm finished: the checkpoints hold the rest
+    except (OSError, ValueError, KeyError, TypeError):  # ValueError: bad JSON or UTF-8
+        raise UsageError(f"--resume: {out / 'results.json'} is not a sweep's results "
+                         "file") from None
+    # the checkpoint's config is compared again after the compile (run_algo); comparing
+    # it here too makes a resume with other options fail at once
+    for name, cfg in cfgs.items():
+        try:
+            meta = checkpoint.read_meta(out / "checkpoints" / name)
+        except checkpoint.CheckpointError as e:
+            raise UsageError(f"--resume: {e}") from None
+        # a grid run's n_runs counts seeds x grid points: run_algo compares that one
+        if meta is not None and (
+                meta.get("config") != json.loads(json.dumps(C.to_dict(cfg)))
+                or meta.get("seed") != int(args.seed)
+                or ("grid" not in meta and meta.get("n_runs") != n_runs)):
+            raise UsageError(f"--resume: {out / 'checkpoints' / name} was written with other "
+                             "options (config, --seed or --seeds); resume with the options "
+                             "of the interrupted sweep")
+    return every, devices, out, previous, previous_cfgs
+
+
+def check_summary(args, cfgs: dict, n_runs: int, every: int, devices, out: Path) -> dict:
+    """What ``--check`` prints: the sweep that these options would run."""
+    from imqelm_jax import config as C
+
+    base = args.base_cfg
+    return {
+        "env": base.env,
+        "n_runs": n_runs,
+        "seed": int(args.seed),
+        "algos": list(cfgs) + ([PPO] if args.run_ppo else []),
+        "ppo_seeds": int(args.ppo_seeds) if args.run_ppo else None,
+        "devices": "all" if devices is None else devices,
+        "checkpoint_every": every,
+        "out": str(out),
+        "resume": args.resume is not None,
+        "env_overrides": dict(base.env_overrides),
+        "configs": {a: C.to_dict(c) for a, c in cfgs.items()},
+    }
 
 
 def run_algo(cfg, n_runs: int, seed: int, progress: bool = True, ckpt_dir: Path | None = None,
-             ckpt_every: int = 0, stop_after: int | None = None, resume: bool = True, devices=None):
+             ckpt_every: int = 0, stop_after: int | None = None, resume: bool = True, devices=None,
+             grid: dict | None = None):
     """One algorithm over ``n_runs`` seeds. Returns (summary dict, per-run dict, state).
+
+    ``grid`` ({traceable agent field: P values}, e.g. ``{"xi": [0, 0.1], "lam": [1, 1]}``)
+    runs P grid points x ``n_runs`` seeds as one batch and one compile: run ``j`` is seed
+    ``j % n_runs`` (the same keys at every point) of point ``j // n_runs``.
 
     ``devices`` (None: all local devices; an int n: the first n) is passed to
     ``protocol.make_runner``: the runs are sharded over them.
@@ -168,20 +278,32 @@ def run_algo(cfg, n_runs: int, seed: int, progress: bool = True, ckpt_dir: Path 
     env, params = protocol.env_params(cfg)
     runner = protocol.make_runner(cfg, params, devices=devices)
     base = jax.random.PRNGKey(seed)
-    keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(n_runs))
+    hyper = None
+    n_points = 1
+    if grid:
+        n_points = len(next(iter(grid.values())))
+        hyper = {k: np.repeat(np.asarray(v, np.float32), n_runs) for k, v in grid.items()}
+    idx = jnp.tile(jnp.arange(n_runs), n_points)
+    keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(idx)
+    n_runs = n_runs * n_points  # from here on: the whole batch
 
     t0 = time.perf_counter()
-    state = runner.init(keys)
+    state = runner.init(keys, hyper)
     runner.compile_for(state)  # the full-size chunk; compacted sizes compile on demand
     compile_s = time.perf_counter() - t0
-    meta = {"config": C.to_dict(cfg), "seed": seed, "n_runs": n_runs}
+    meta = {"config": C.to_dict(cfg), "seed": seed, "n_runs": n_runs,
+            **({"grid": {k: [float(x) for x in v] for k, v in grid.items()}} if grid else {})}
     start = 0
     if resume and ckpt_dir is not None and checkpoint.latest(ckpt_dir) is not None:
         state, start, old = checkpoint.restore(ckpt_dir, state)
         if old.get("config") != json.loads(json.dumps(meta["config"])) or \
-                old.get("seed") != seed or old.get("n_runs") != n_runs:
+                old.get("seed") != seed or old.get("n_runs") != n_runs or \
+                old.get("grid") != meta.get("grid"):
             raise checkpoint.CheckpointError(
                 f"{ckpt_dir}: checkpoint was written for another config, seed or seed count")
+        # said, so that a user (and the kill test) can see how little an interruption cost
+        print(f"{cfg.algo}: resuming from chunk {start} of the checkpoint in {ckpt_dir}",
+              file=sys.stderr)
 
     bar = None
     if progress:
@@ -230,6 +352,8 @@ def run_algo(cfg, n_runs: int, seed: int, progress: bool = True, ckpt_dir: Path 
         "runs_with_nonfinite": int((per_run["nonfinite_failures"] > 0).sum()),
         "unfinished_runs": int((~per_run["done"]).sum()),
         "n_devices": runner.n_devices,
+        # 0: not resumed; else the chunk the run went on from (10**9: it had finished)
+        "resumed_from_chunk": start,
     })
     return summary, per_run, state
 
@@ -303,8 +427,9 @@ _STOP_AFTER = None
 def save_runs(path: Path, state, per_run: dict) -> None:
     """Per-run arrays, the figure traces and the trained ELMs of every run (for figures and
     controller export): ``train_trace`` / ``trial_trace`` with channels
-    ``protocol.TRAIN_TRACE`` / ``TRIAL_TRACE``, and ``q_*`` / ``actor_*`` ELM arrays when
-    the algorithm has them. Written atomically."""
+    ``protocol.TRAIN_TRACE`` / ``TRIAL_TRACE``, ``q_*`` / ``actor_*`` ELM arrays when
+    the algorithm has them, and ``ac_actor_w1, ac_actor_w2, ac_critic_w1, ac_critic_w2``
+    for the actor-critic reading (``baselines.adhdp.ADHDPState``). Written atomically."""
     import jax
 
     from imqelm_jax import protocol
@@ -320,6 +445,13 @@ def save_runs(path: Path, state, per_run: dict) -> None:
         if elm_ is not None and hasattr(elm_, "beta"):
             for f in ("w", "b", "beta"):
                 arrays[f"{net}_{f}"] = np.asarray(getattr(elm_, f))
+    # the actor-critic reading (im-elm-ac, elm-ac, adhdp): bias-free nets Net(w1, w2); an
+    # "ac_" prefix keeps them apart from the Q reading's action ELM ``actor_*``
+    nets = {net: getattr(s.agent, net, None) for net in ("actor", "critic")}
+    if all(hasattr(v, "w1") and hasattr(v, "w2") for v in nets.values()):
+        for net, v in nets.items():
+            for f in ("w1", "w2"):
+                arrays[f"ac_{net}_{f}"] = np.asarray(getattr(v, f))
     tmp = path.with_name(path.name + ".tmp.npz")
     np.savez_compressed(tmp, **arrays)
     os.replace(tmp, path)
@@ -329,38 +461,29 @@ def main(argv=None) -> int:
     from imqelm_jax import config as C
     from imqelm_jax import stats
 
+    # every check before anything is compiled or written, so bad input fails in milliseconds
     try:
         args = parse_args(argv)
         n_runs, cfgs = build_configs(args)
+        every, devices, out, previous, previous_cfgs = check_run_options(args, cfgs, n_runs)
     except (C.ConfigError, UsageError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    if args.check:
+        print(json.dumps(_jsonable(check_summary(args, cfgs, n_runs, every, devices, out)),
+                         indent=1))
+        return 0
 
     import jax
 
     from imqelm_jax.protocol import env_params
 
     try:
-        every = _positive_int("--checkpoint-every", args.checkpoint_every, 0, 10**6)
-        devices = (None if args.devices == "all" else
-                   _positive_int("--devices", args.devices, 1, len(jax.local_devices())))
-    except UsageError as e:
-        print(f"error: {e}", file=sys.stderr)
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:  # no permission, a file in the way higher up, a name too long
+        print(f"error: --out {str(out)!r} cannot be created: {e.strerror or e}", file=sys.stderr)
         return 2
-    out = Path(args.resume or args.out).absolute()
-    previous, previous_cfgs = {}, {}
-    if args.resume:
-        try:
-            old_doc = json.loads((out / "results.json").read_text())
-            previous, previous_cfgs = old_doc["algorithms"], old_doc["configs"]
-        except FileNotFoundError:
-            pass
-        except (json.JSONDecodeError, KeyError, TypeError):
-            print(f"error: {out / 'results.json'} is not a sweep's results file",
-                  file=sys.stderr)
-            return 2
-    out.mkdir(parents=True, exist_ok=True)
-    first = next(iter(cfgs.values()))
+    first = next(iter(cfgs.values()), args.base_cfg)  # base_cfg: a brax-ppo-only sweep
     _, params = env_params(first)
     doc = {
         "env": first.env,
@@ -378,14 +501,8 @@ def main(argv=None) -> int:
     per_runs = {}
     from imqelm_jax.checkpoint import CheckpointError
 
-    if not args.resume:
-        stale = [n for n in cfgs if (out / "checkpoints" / n).exists()]
-        if stale and not args.force:
-            print(f"error: {out / 'checkpoints'} holds checkpoints of an earlier sweep "
-                  f"({', '.join(stale)}); use --resume {out} to continue it, --force to "
-                  "replace it, or another --out", file=sys.stderr)
-            return 2
-        for n in stale:
+    if args.resume is None:  # check_run_options refused stale checkpoints without --force
+        for n in [n for n in cfgs if (out / "checkpoints" / n).exists()]:
             import shutil
 
             shutil.rmtree(out / "checkpoints" / n)
@@ -447,7 +564,7 @@ def main(argv=None) -> int:
             print(f"warning: {name}: {r['nonfinite_failures']} falls came from a NaN/inf state "
                   f"in {r['runs_with_nonfinite']} runs", file=sys.stderr)
     (out / "table.txt").write_text(table + "\n")
-    if not args.no_figures:
+    if not args.no_figures and cfgs:  # the figures need a protocol algorithm's runs
         from imqelm_jax.figures import make_figures
 
         doc["figures"] = [os.path.relpath(f, out) for f in make_figures(out)]

@@ -6,7 +6,7 @@
 
 Measures, in one process:
 
-(a) the full learning loop: ``protocol.make_runner`` with the paper preset, jit-compiled
+(a) the full learning loop: ``protocol.make_runner`` with the ``q-reading`` preset, jit-compiled
     (``lower().compile()``, not timed), then timed chunks (by default one chunk of the
     preset's 4096 steps, so that once-a-chunk work is amortised as in a sweep). So
     that every run stays active while it is timed, ``protocol.max_failures`` is set to the
@@ -57,7 +57,7 @@ def parse_args(argv):
                     help="timed learning-loop steps per run (rounded up to whole chunks)")
     ap.add_argument("--chunk-steps", type=int, default=4096,
                     help="steps per jit call of the learning loop (a multiple of solve_every; "
-                    "default the paper preset's, so that once-a-chunk work such as "
+                    "default the Q-reading preset's, so that once-a-chunk work such as "
                     "agent.begin_chunk is amortised as in a real sweep)")
     ap.add_argument("--warmup-chunks", type=int, default=0,
                     help="untimed chunks run after compilation, before timing")
@@ -83,10 +83,10 @@ def _seed_counts(text: str) -> list[int]:
 
 
 def learning_config(total_steps: int, chunk_steps: int):
-    """The paper preset with protocol limits that let no run finish in ``total_steps``."""
+    """The Q-reading preset with protocol limits that let no run finish in ``total_steps``."""
     from imqelm_jax import config as C
 
-    cfg = C.preset("paper")
+    cfg = C.preset("q-reading")
     proto = replace(
         cfg.protocol,
         chunk_steps=chunk_steps,
@@ -406,7 +406,7 @@ def main(argv=None) -> int:
     res = build_results(learning, env_only, numpy_ref, seeds)
     res["settings"] = {"seeds": seeds, "steps": args.steps, "chunk_steps": args.chunk_steps,
                        "warmup_chunks": args.warmup_chunks, "env_steps": args.env_steps,
-                       "numpy_steps": args.numpy_steps, "seed": args.seed, "preset": "paper"}
+                       "numpy_steps": args.numpy_steps, "seed": args.seed, "preset": "q-reading"}
     res["machine"] = {"jax_version": jax.__version__,
                       "devices": [str(d) for d in jax.devices()],
                       "cpu_count": os.cpu_count(),

@@ -312,3 +312,58 @@ def step_torques(key: jax.Array, state: TWIPState, torques_lr, params: TWIPParam
     limit = params.max_force * params.R / 2
     torques = jnp.clip(jnp.asarray(torques_lr, _F32), -limit, limit)
     return _advance(state, torques, params)
+
+
+# --- perturbed robots and pushes (robustness tests, domain randomisation) ------------------------
+
+
+def scaled_params(params: TWIPParams, m=1.0, L=1.0, R=1.0, friction=1.0) -> TWIPParams:
+    """``params`` with body mass, axle-to-CoM distance, wheel radius and both viscous
+    frictions multiplied by the given factors, and the inertias that depend on them rescaled
+    as the NXTway-GS formulas of :func:`nxtway_params` do: the body stays a uniform block
+    whose height is ``2 L``, so ``J_theta ~ m L^2`` and ``J_phi, J_roll ~ m`` (their width
+    and depth terms do not involve L); the wheel stays a uniform disc of unchanged mass, so
+    ``J_w ~ R^2``. A heavier robot with the old inertia, or a longer body with the old
+    ``J_theta``, would be a physically inconsistent robot; scaling relative to ``params``
+    (not rebuilding from the NXTway-GS constants) keeps any other override. At the default
+    params this equals ``nxtway_params(m=m * 0.6, H=L * 0.144, R=R * 0.04)`` with the
+    frictions scaled.
+
+    The motors are unchanged: a force level drives the same wheel torque whatever the
+    radius, so ``max_force`` (the ground force at full torque, ``2 tau_max / R``) becomes
+    ``max_force / R`` and the torque limit ``max_force R / 2`` stays. (Keeping ``max_force``
+    would let the motor driver know the true radius and hide the mismatch.) The factors may
+    be traced arrays (vmap over robots)."""
+    p = params
+    return p.replace(
+        max_force=p.max_force / R,
+        m=p.m * m,
+        L=p.L * L,
+        R=p.R * R,
+        J_theta=p.J_theta * m * L**2,
+        J_phi=p.J_phi * m,
+        J_roll=p.J_roll * m,
+        J_w=p.J_w * R**2,
+        f_m=p.f_m * friction,
+        f_w=p.f_w * friction,
+    )
+
+
+def push(state: TWIPState, impulse, params: TWIPParams) -> TWIPState:
+    """The state just after a horizontal impulse ``impulse`` (N s, positive toward +x)
+    applied at the body's centre of mass: an instantaneous blow, short against ``dt``, so
+    the positions do not move and the velocities jump by ``M(theta)^-1 Q`` (impulsive
+    Lagrange equations). The CoM's horizontal position is ``x + L sin(theta)``, so the
+    generalised impulse is ``Q = impulse * [1, L cos(theta)]`` on ``(x, theta)``; yaw is not
+    excited (the blow is on the centre line). At the default robot upright, 0.1 N s gives
+    ``d theta_dot`` ~ 0.7 rad/s and ``d x_dot`` ~ 0.1 m/s (the wheels roll under the
+    body)."""
+    p = params
+    impulse = jnp.asarray(impulse, _F32)
+    m_xx, m_xt, m_tt, _, _ = _inertia(state.theta, p)
+    q_x, q_th = impulse, impulse * p.L * jnp.cos(state.theta)
+    det = m_xx * m_tt - m_xt**2
+    d_xd = (m_tt * q_x - m_xt * q_th) / det
+    d_thd = (m_xx * q_th - m_xt * q_x) / det
+    return state.replace(theta_dot=(state.theta_dot + d_thd).astype(_F32),
+                         x_dot=(state.x_dot + d_xd).astype(_F32))

@@ -25,13 +25,21 @@ class Algorithm(NamedTuple):
 _REGISTRY: dict[str, Algorithm] = {}
 
 
-def _elm_ac_default():
+def paper_elm_ac():
+    """The ELM actor-critic reading as the "paper" preset runs it.
+
+    Within the paper's structure: 8 hidden units per ELM (frozen: extreme learning
+    machines), gamma 0.86, the §4.1 band reward. Our choices (measured in
+    ``docs/learning.md``): the IM weight xi = 0.5; random hidden weights drawn from
+    U[-2, 2] on the scaled inputs (``init_range``; U[-1, 1], Si & Wang's range, leaves the
+    bipolar units nearly linear over the visited states); and both ELMs re-drawn when
+    learning stalls (``reinit_when_stuck``: the last 6 trials' lengths all within 100 steps
+    of each other), the ELM way to leave a bad random hidden layer. Chosen on seeds 0-63 of
+    a 64-seed screen (``docs/learning.md`` has the 256-seed rows)."""
     from imqelm_jax.baselines import adhdp
 
-    # within the paper's structure: 8 hidden units per ELM (frozen: extreme learning
-    # machines), gamma 0.86, the §4.1 band reward; the IM weight xi is our choice
     return adhdp.ADHDPConfig(n_hidden=8, gamma=0.86, reward="band", freeze_hidden=True,
-                             xi=0.5)
+                             xi=0.5, init_range=2.0, reinit_when_stuck=True, stuck_diff=100)
 
 
 def register(alg: Algorithm) -> None:
@@ -85,7 +93,7 @@ def _load_builtin() -> None:
     def elm_ac(on: bool):
         def adapt(a):
             a = (a if isinstance(a, adhdp.ADHDPConfig) and a.freeze_hidden
-                 else _elm_ac_default())
+                 else paper_elm_ac())
             return dataclasses.replace(a, intrinsic=on)
 
         return adapt

@@ -46,14 +46,50 @@ def save(directory: Path, state, next_chunk: int, meta: dict[str, Any]) -> None:
     mngr.close()
 
 
+#: orbax writes this into a checkpoint's temporary folder just before the atomic rename
+COMMIT_FILE = "commit_success.txt"
+
+
 def latest(directory: Path) -> int | None:
+    """The newest finished step in ``directory`` (None: none).
+
+    A save killed midway leaves ``<step>.orbax-checkpoint-tmp-*``, which orbax never lists.
+    A folder named like a step but without the commit file is a step that orbax was deleting
+    (``max_to_keep``) when the process died, or a foreign folder: it is skipped, so that a
+    kill at any moment cannot make the resume pick a broken step over an older whole one.
+    Where no step has the commit file at all (an orbax that does not write it), orbax's own
+    latest step is used, so such checkpoints still resume."""
     directory = Path(directory)
     if not directory.is_dir():
         return None
     mngr = _manager(directory)
-    step = mngr.latest_step()
-    mngr.close()
-    return step
+    try:
+        steps = sorted(mngr.all_steps(), reverse=True)
+    finally:
+        mngr.close()
+    committed = [s for s in steps if (directory / str(s) / COMMIT_FILE).is_file()]
+    if committed:
+        return committed[0]
+    return steps[0] if steps else None
+
+
+def read_meta(directory: Path) -> dict | None:
+    """The JSON part of the latest checkpoint (config, seed, run count, next chunk), without
+    the state: cheap enough to check a --resume before anything is compiled. None: no
+    checkpoint; CheckpointError: one that cannot be read."""
+    import orbax.checkpoint as ocp
+
+    step = latest(directory)
+    if step is None:
+        return None
+    mngr = _manager(directory)
+    try:
+        return dict(mngr.restore(step, args=ocp.args.Composite(
+            meta=ocp.args.JsonRestore()))["meta"])
+    except Exception as e:  # orbax raises many types for truncated or foreign files
+        raise CheckpointError(f"{directory}: cannot read checkpoint {step}: {e}") from None
+    finally:
+        mngr.close()
 
 
 def restore(directory: Path, template) -> tuple[Any, int, dict]:

@@ -87,6 +87,10 @@ class ProtocolConfig:
     # balance time: the time after which |theta| stays inside this band for the rest of
     # the successful trial (see docs/paper.md)
     settle_band: float = 0.025
+    # domain randomisation (robot only): each run draws its body mass, axle-to-CoM distance,
+    # wheel radius and friction once, each uniform in [1 - w, 1 + w] times nominal, from its
+    # own key (protocol.run_params); w = 0 (the default) trains on the nominal robot
+    randomise_params: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -123,6 +127,19 @@ def _check_int(name: str, value: Any, lo: int, hi: int):
         raise ConfigError(f"{name} must be an integer in [{lo}, {hi}], got {value!r}")
 
 
+def _check_bool(name: str, value: Any):
+    # a truthy string such as "no" would silently switch the option on
+    if not isinstance(value, bool):
+        raise ConfigError(f"{name} must be true or false, got {value!r}")
+
+
+def _check_tuple(name: str, value: Any, lo: int, hi: int):
+    # a bare number or None would fail in len() with a TypeError instead of naming the field
+    if not isinstance(value, tuple) or not lo <= len(value) <= hi:
+        what = f"{lo}" if lo == hi else f"{lo} to {hi}"
+        raise ConfigError(f"{name} must be a tuple of {what} numbers, got {value!r}")
+
+
 def _check_choice(name: str, value: Any, choices):
     if value not in choices:
         raise ConfigError(f"{name} must be one of {', '.join(map(str, choices))}; got {value!r}")
@@ -144,12 +161,12 @@ def validate_agent(a: AgentConfig, prefix: str = "agent.") -> AgentConfig:
     _check_number(p + "weight_range", a.weight_range, 0.0, 1e3, lo_open=True)
     _check_number(p + "bias_range", a.bias_range, 0.0, 1e3)
     _check_number(p + "ridge", a.ridge, 0.0, 1e6, lo_open=True)
-    if len(a.obs_scale) != 4:
-        raise ConfigError(f"{p}obs_scale must hold 4 positive numbers, got {a.obs_scale!r}")
+    _check_bool(p + "intrinsic", a.intrinsic)
+    _check_bool(p + "redraw_on_failure", a.redraw_on_failure)
+    _check_tuple(p + "obs_scale", a.obs_scale, 4, 4)
     for i, s in enumerate(a.obs_scale):
         _check_number(f"{p}obs_scale[{i}]", s, 0.0, 1e6, lo_open=True)
-    if not 1 <= len(a.force_levels) <= 64:
-        raise ConfigError(f"{p}force_levels must hold 1 to 64 numbers, got {a.force_levels!r}")
+    _check_tuple(p + "force_levels", a.force_levels, 1, 64)
     for i, f in enumerate(a.force_levels):
         _check_number(f"{p}force_levels[{i}]", f, -1.0, 1.0)
     _check_number(p + "temperature", a.temperature, 0.0, 1e3, lo_open=True)
@@ -175,6 +192,8 @@ def validate_protocol(c: ProtocolConfig, prefix: str = "protocol.") -> ProtocolC
     _check_int(p + "chunk_steps", c.chunk_steps, 1, 10_000_000)
     _check_int(p + "trace_steps", c.trace_steps, 1, 100_000)
     _check_number(p + "settle_band", c.settle_band, 0.0, 10.0, lo_open=True)
+    # below 1, so that every drawn factor stays positive (a robot with a mass)
+    _check_number(p + "randomise_params", c.randomise_params, 0.0, 0.9)
     return c
 
 
@@ -183,12 +202,19 @@ def validate(cfg: Config) -> Config:
     from imqelm_jax import algorithms
 
     _check_choice("env", cfg.env, env_names())
+    # before the registry lookup, which would raise TypeError for an unhashable value
+    _check_choice("algo", cfg.algo, algorithms.names())
     alg = algorithms.get(cfg.algo)
     if not isinstance(cfg.agent, alg.config_cls):
         raise ConfigError(f"agent config for {cfg.algo} must be {alg.config_cls.__name__}, "
                           f"got {type(cfg.agent).__name__}")
     alg.validate(cfg.agent)
+    if not isinstance(cfg.protocol, ProtocolConfig):
+        raise ConfigError(f"protocol must be a ProtocolConfig, got {type(cfg.protocol).__name__}")
     validate_protocol(cfg.protocol)
+    if cfg.protocol.randomise_params and cfg.env != "twip":
+        raise ConfigError("protocol.randomise_params must be 0 unless env is twip "
+                          f"(it scales the robot's m, L, R, friction); got env {cfg.env!r}")
     if cfg.agent.solve_every > cfg.protocol.chunk_steps or (
         cfg.protocol.chunk_steps % cfg.agent.solve_every
     ):
@@ -214,8 +240,23 @@ _ENV_POSITIVE = {
 }
 
 
+def env_param_names(env: str) -> set[str]:
+    """The parameters of ``env`` that can be overridden: the static ones (``substeps``, a
+    field with ``pytree_node=False``) change the compiled step, not a value in it."""
+    import envs
+
+    params = envs.make(env).default_params()
+    return {f.name for f in fields(params) if f.metadata.get("pytree_node", True)}
+
+
 def validate_env_overrides(env: str, overrides, known) -> None:
     """Each (name, value) must name a parameter of ``env`` and lie in its range."""
+    if not isinstance(overrides, tuple):
+        raise ConfigError(f"env_overrides must be a tuple of (name, value) pairs, "
+                          f"got {overrides!r}")
+    for item in overrides:
+        if not (isinstance(item, tuple) and len(item) == 2 and isinstance(item[0], str)):
+            raise ConfigError(f"env_overrides must hold (name, value) pairs, got {item!r}")
     for name, value in overrides:
         if name not in known:
             raise ConfigError(f"unknown {env} parameter {name!r}; known: "
@@ -244,15 +285,29 @@ def for_algo(cfg: Config, algo: str) -> Config:
     return replace(cfg, algo=algo, agent=alg.adapt(cfg.agent))
 
 
-PRESETS: dict[str, Config] = {
-    # the paper's structure: 8 hidden units, gamma 0.86, kappa 0.92, T = 0.01 s, r of §4.1
-    "paper": Config(),
+def _paper() -> Config:
+    """The best reading found within the paper's structure (issue 3, ``docs/learning.md``):
+    the ELM actor-critic ``im-elm-ac`` (8 hidden units per ELM, gamma 0.86, T = 0.01 s,
+    the §4.1 band reward), see ``algorithms.paper_elm_ac``."""
+    from imqelm_jax import algorithms
+
+    return Config(algo="im-elm-ac", agent=algorithms.paper_elm_ac())
+
+
+#: name -> a function building the preset (the baselines' configs live in modules that
+#: import this one, so presets are built on demand)
+PRESETS: dict[str, Any] = {
+    "paper": _paper,
+    # the Q reading in the paper's structure: 8 hidden units, gamma 0.86, kappa 0.92,
+    # T = 0.01 s, r of §4.1 (AgentConfig's defaults)
+    "q-reading": Config,
 }
 
 
 def preset(name: str) -> Config:
+    """The named preset (``paper``: the headline; ``q-reading``: the Q reading)."""
     _check_choice("preset", name, tuple(PRESETS))
-    return PRESETS[name]
+    return PRESETS[name]()
 
 
 def with_overrides(cfg: Config, overrides: dict[str, Any]) -> Config:

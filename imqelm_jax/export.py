@@ -1,21 +1,27 @@
 """Export one run's trained controller from a sweep's results (``benchmarks.sweep``) to a
 framework-free, versioned format (``docs/export.md``)::
 
-    python -m imqelm_jax.export --from results --algo im-q-elm --out export/
+    python -m imqelm_jax.export --from results --out export/
+    python -m imqelm_jax.export --from results --algo im-elm-ac --out export/
     python -m imqelm_jax.export --from results --algo q-elm --run 3 --out export/ --force
 
+Two kinds of controller: ``q_elm``, the Q reading's ELMs (``im-q-elm``, ``q-elm``), and
+``actor_critic``, the actor-critic reading's nets (``im-elm-ac``, ``elm-ac``, ``adhdp``;
+``baselines.adhdp.act_greedy``). The kind follows from the networks in ``runs_<algo>.npz``.
 Writes into ``--out`` (a new folder; an existing one only with ``--force``):
 
-* ``controller.json``: format name and version, the observation order and units, every
-  number the policy needs (obs_scale, force_levels, max_force in N, action_input_gain,
-  q_head, activation, the evaluation and action ELM arrays as lists), the robot's
-  parameters (incl. dt) and provenance (algorithm, run index, seed, success);
-* ``controller.npz``: the same ELM arrays, exactly;
+* ``controller.json``: format name, version and kind, the observation order and units,
+  every number the policy needs (obs_scale, force_levels, max_force in N, activation, the
+  network arrays as lists, ...), the robot's parameters (incl. dt) and provenance
+  (algorithm, run index, seed, success);
+* ``controller.npz``: the same network arrays, exactly;
 * ``controller.h``: a C header with the weights as ``static const float`` arrays and
   ``float imqelm_force(const float obs[4])`` returning newtons.
 
-The run defaults to the first successful one; a run that never balanced is refused unless
-``--allow-unsuccessful``. Every error is one line naming the file and the problem, exit 2.
+``--algo`` defaults to the first algorithm of ``results.json`` (in sweep order) whose runs
+file holds exportable networks and a successful run; the run defaults to the first
+successful one. A run that never balanced is refused unless ``--allow-unsuccessful``.
+Every error is one line naming the file and the problem, exit 2.
 ``imqelm_jax.numpy_controller`` loads the result without JAX.
 """
 
@@ -33,13 +39,19 @@ import numpy as np
 
 from imqelm_jax.numpy_controller import FORMAT, FORMAT_VERSION, OBS_NAMES, OBS_UNITS
 
-#: the per-run arrays an export needs from ``runs_<algo>.npz``
-NEEDED = ("success", "failures", "steps", "q_w", "q_b", "q_beta",
-          "actor_w", "actor_b", "actor_beta")
+#: the per-run arrays every export needs from ``runs_<algo>.npz``
+RUN_FIELDS = ("success", "failures", "steps")
+#: and those of each kind (``benchmarks.sweep.save_runs`` writes them)
 ELM_ARRAYS = ("q_w", "q_b", "q_beta", "actor_w", "actor_b", "actor_beta")
-#: the agent config fields the policy needs
+AC_ARRAYS = ("ac_actor_w1", "ac_actor_w2", "ac_critic_w1", "ac_critic_w2")
+NEEDED = RUN_FIELDS + ELM_ARRAYS  # kind q_elm
+AC_NEEDED = RUN_FIELDS + AC_ARRAYS  # kind actor_critic
+#: the agent config fields the policy needs, per kind
 AGENT_FIELDS = ("obs_scale", "force_levels", "action_input_gain", "q_head", "activation",
                 "behaviour", "n_hidden")
+AC_AGENT_FIELDS = ("obs_scale", "n_hidden")
+#: the actor-critic nets' g (``baselines.adhdp.bipolar``, fixed there, not a config field)
+AC_ACTIVATION = "bipolar_sigmoid"
 
 
 class ExportError(Exception):
@@ -85,16 +97,31 @@ def load_runs(results_dir, algo: str) -> dict[str, np.ndarray]:
     except Exception as e:  # a damaged zip raises BadZipFile, EOFError, zlib.error, ...
         raise ExportError(f"{path}: not a readable .npz (truncated or corrupt? "
                           f"{type(e).__name__}: {e})") from None
-    missing = [k for k in NEEDED if k not in runs]
+    kind = runs_kind(runs)
+    needed = AC_NEEDED if kind == "actor_critic" else NEEDED
+    missing = [k for k in needed if k not in runs]
     if missing:
-        extra = (" (this algorithm has no IM-Q-ELM networks; only im-q-elm and q-elm "
-                 "runs can be exported)" if "q_w" in missing and "success" in runs else "")
-        raise ExportError(f"{path}: not a runs file of IM-Q-ELM: missing arrays "
-                          f"{', '.join(missing)}{extra}")
+        if kind == "actor_critic" or "q_w" in runs:
+            what = "not a complete runs file"
+        else:  # neither kind's networks: say what would have been needed for either
+            missing = [k for k in RUN_FIELDS if k not in runs] + [
+                f"{' '.join(ELM_ARRAYS)} (IM-Q-ELM) or {' '.join(AC_ARRAYS)} (actor-critic)"]
+            what = ("no networks to export (only im-q-elm, q-elm, im-elm-ac, elm-ac and "
+                    "adhdp runs have them; files from an older benchmarks.sweep lack the "
+                    "actor-critic ones)")
+        raise ExportError(f"{path}: {what}: missing arrays {', '.join(missing)}")
     n = runs["success"].shape[0] if runs["success"].ndim == 1 else -1
-    if n < 1 or any(runs[k].shape[:1] != (n,) for k in NEEDED):
+    if n < 1 or any(runs[k].shape[:1] != (n,) for k in needed):
         raise ExportError(f"{path}: arrays disagree on the number of runs "
-                          + ", ".join(f"{k}{runs[k].shape}" for k in NEEDED))
+                          + ", ".join(f"{k}{runs[k].shape}" for k in needed))
+    if kind == "actor_critic":
+        nh = runs["ac_actor_w2"].shape[-1]
+        shapes = {"ac_actor_w1": (n, 4, nh), "ac_actor_w2": (n, nh),
+                  "ac_critic_w1": (n, 5, nh), "ac_critic_w2": (n, nh)}
+        for k, s in shapes.items():
+            if runs[k].shape != s:
+                raise ExportError(f"{path}: {k} has shape {runs[k].shape}, expected {s}")
+        return runs
     nh = runs["q_b"].shape[-1]
     shapes = {"q_w": (n, 5, nh), "q_b": (n, nh), "q_beta": (n, nh + 1, 2),
               "actor_w": (n, 4, runs["actor_b"].shape[-1]),
@@ -103,6 +130,43 @@ def load_runs(results_dir, algo: str) -> dict[str, np.ndarray]:
         if runs[k].shape != s:
             raise ExportError(f"{path}: {k} has shape {runs[k].shape}, expected {s}")
     return runs
+
+
+def runs_kind(runs) -> str:
+    """The controller kind a runs file's networks give: ``actor_critic`` where it has the
+    ``ac_*`` nets, else ``q_elm``."""
+    return "actor_critic" if any(k in runs for k in AC_ARRAYS) else "q_elm"
+
+
+def default_algo(results_dir, results: dict) -> tuple[str, list[str]]:
+    """The algorithm to export when ``--algo`` is not given: the first of ``results.json``
+    (sweep order) whose ``runs_<algo>.npz`` has exportable networks and a successful run;
+    else the first with exportable networks (its export then says that no run succeeded);
+    else the first with a runs file (its export then says what is wrong with it). Also
+    returns the algorithms passed over for an unreadable runs file or one without networks
+    (named in the error when the chosen one cannot be exported either)."""
+    where = Path(results_dir) / "results.json"
+    names = list(results["algorithms"]) or list(results["configs"])
+    present = [a for a in names if (Path(results_dir) / f"runs_{a}.npz").is_file()]
+    if not present:
+        raise ExportError(f"{where}: no runs_<algo>.npz beside it for any of its algorithms "
+                          f"({', '.join(names) or 'none'})")
+    exportable, skipped = [], []
+    for a in present:
+        try:
+            with np.load(Path(results_dir) / f"runs_{a}.npz", allow_pickle=False) as d:
+                files = set(d.files)
+                if not {"success", "q_w"} <= files and not {"success", *AC_ARRAYS} <= files:
+                    skipped.append(a)
+                    continue
+                success = np.asarray(d["success"]).astype(bool)
+        except Exception:  # a damaged file: skipped here, reported if nothing else fits
+            skipped.append(a)
+            continue
+        if success.any():
+            return a, skipped
+        exportable.append(a)
+    return (exportable or present)[0], skipped
 
 
 def choose_run(runs: dict, run: int | None, allow_unsuccessful: bool, where: str) -> int:
@@ -133,34 +197,43 @@ def choose_run(runs: dict, run: int | None, allow_unsuccessful: bool, where: str
 # ------------------------------------------------------------------ the controller document
 
 
-def build(results: dict, runs: dict, algo: str, run: int, source: str = "") -> dict:
-    """The ``controller.json`` document of run ``run`` of ``algo``."""
+def _config_env_arrays(results, runs, algo, run, source, agent_fields, names, what):
+    """The run's config, robot parameters and network arrays, checked."""
     where = f"{source}/results.json" if source else "results.json"
     cfg = results["configs"].get(algo)
     if not isinstance(cfg, dict) or not isinstance(cfg.get("agent"), dict):
         raise ExportError(f"{where}: no config for algorithm {algo!r} (configs: "
                           f"{', '.join(results['configs']) or 'none'})")
     agent = cfg["agent"]
-    missing = [k for k in AGENT_FIELDS if k not in agent]
+    missing = [k for k in agent_fields if k not in agent]
     if missing:
         raise ExportError(f"{where}: configs.{algo}.agent lacks {', '.join(missing)} "
-                          "(not an IM-Q-ELM config)")
+                          f"(not an {what} config)")
     env = dict(results["env_params"])
     for k in ("dt", "max_force", "R", "m", "L", "g"):
         if not isinstance(env.get(k), (int, float)):
             raise ExportError(f"{where}: env_params.{k} missing or not a number")
-    arrays = {k: np.asarray(runs[k][run], np.float32) for k in ELM_ARRAYS}
+    arrays = {k: np.asarray(runs[k][run], np.float32) for k in names}
     bad = [k for k, v in arrays.items() if not np.all(np.isfinite(v))]
     if bad:
         raise ExportError(f"{source}/runs_{algo}.npz: run {run} has non-finite weights in "
                           f"{', '.join(bad)}")
-    if arrays["q_b"].shape[0] != agent["n_hidden"]:
-        raise ExportError(f"{source}/runs_{algo}.npz: {arrays['q_b'].shape[0]} hidden units "
-                          f"but configs.{algo}.agent.n_hidden is {agent['n_hidden']} "
+    return cfg, agent, env, arrays
+
+
+def _hidden_check(n: int, agent: dict, algo: str, source: str) -> None:
+    if n != agent["n_hidden"]:
+        raise ExportError(f"{source}/runs_{algo}.npz: {n} hidden units but "
+                          f"configs.{algo}.agent.n_hidden is {agent['n_hidden']} "
                           "(files from different sweeps?)")
+
+
+def _provenance(results: dict, runs: dict, cfg: dict, algo: str, run: int,
+                source: str) -> dict:
+    """The ``provenance`` object: where the run came from and how it did."""
     seed = results.get("seed")
     success = bool(runs["success"][run])
-    prov = {
+    return {
         "algorithm": algo,
         "run_index": run,
         "seed": seed,
@@ -180,9 +253,21 @@ def build(results: dict, runs: dict, algo: str, run: int, source: str = "") -> d
         "exported_utc": datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
         "config": cfg,
     }
+
+
+def build(results: dict, runs: dict, algo: str, run: int, source: str = "") -> dict:
+    """The ``controller.json`` document of run ``run`` of ``algo``; its kind follows from
+    the networks in ``runs``."""
+    if runs_kind(runs) == "actor_critic":
+        return build_actor_critic(results, runs, algo, run, source)
+    cfg, agent, env, arrays = _config_env_arrays(results, runs, algo, run, source,
+                                                 AGENT_FIELDS, ELM_ARRAYS, "IM-Q-ELM")
+    _hidden_check(arrays["q_b"].shape[0], agent, algo, source)
+    prov = _provenance(results, runs, cfg, algo, run, source)
     return {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
+        "kind": "q_elm",
         "policy": "actor_nearest" if agent["behaviour"] == "actor" else "q_greedy",
         "obs": [{"name": n, "unit": u} for n, u in zip(OBS_NAMES, OBS_UNITS, strict=True)],
         "obs_scale": [float(v) for v in agent["obs_scale"]],
@@ -196,6 +281,34 @@ def build(results: dict, runs: dict, algo: str, run: int, source: str = "") -> d
         "actor": {f: arrays[f"actor_{f}"].tolist() for f in ("w", "b", "beta")},
         "env": env,
         "provenance": prov,
+    }
+
+
+def build_actor_critic(results: dict, runs: dict, algo: str, run: int,
+                       source: str = "") -> dict:
+    """The ``controller.json`` document (kind ``actor_critic``) of run ``run`` of ``algo``:
+    the nets of ``baselines.adhdp.ADHDPState``, whose greedy policy is
+    ``adhdp.act_greedy``: level +1 where the action net's u >= 0 else -1, times max_force
+    (``protocol._step``: ``force = level * params.max_force``)."""
+    cfg, agent, env, arrays = _config_env_arrays(results, runs, algo, run, source,
+                                                 AC_AGENT_FIELDS, AC_ARRAYS, "actor-critic")
+    _hidden_check(arrays["ac_actor_w2"].shape[0], agent, algo, source)
+    return {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "kind": "actor_critic",
+        "policy": "actor_sign",
+        "obs": [{"name": n, "unit": u} for n, u in zip(OBS_NAMES, OBS_UNITS, strict=True)],
+        "obs_scale": [float(v) for v in agent["obs_scale"]],
+        # index 0 where u < 0, index 1 where u >= 0 (adhdp.act's action index)
+        "force_levels": [-1.0, 1.0],
+        "max_force_N": float(env["max_force"]),
+        "activation": AC_ACTIVATION,
+        "n_hidden": int(agent["n_hidden"]),
+        "actor": {f: arrays[f"ac_actor_{f}"].tolist() for f in ("w1", "w2")},
+        "critic": {f: arrays[f"ac_critic_{f}"].tolist() for f in ("w1", "w2")},
+        "env": env,
+        "provenance": _provenance(results, runs, cfg, algo, run, source),
     }
 
 
@@ -228,6 +341,8 @@ _C_ACT = {
 
 def c_header(doc: dict) -> str:
     """``controller.h`` for the controller document ``doc`` (C99, needs ``-lm``)."""
+    if doc.get("kind") == "actor_critic":
+        return c_header_actor_critic(doc)
     q = {k: np.asarray(v, np.float32) for k, v in doc["q"].items()}
     a = {k: np.asarray(v, np.float32) for k, v in doc["actor"].items()}
     n, na = q["b"].shape[0], a["b"].shape[0]
@@ -246,6 +361,7 @@ def c_header(doc: dict) -> str:
         "#include <math.h>",
         "",
         f"#define IMQELM_FORMAT_VERSION {doc['format_version']}",
+        "#define IMQELM_KIND_ACTOR_CRITIC 0",
         f"#define IMQELM_N_HIDDEN {n}",
         f"#define IMQELM_N_ACTOR_HIDDEN {na}",
         f"#define IMQELM_N_LEVELS {len(levels)}",
@@ -335,6 +451,90 @@ def c_header(doc: dict) -> str:
     return "\n".join(lines)
 
 
+def c_header_actor_critic(doc: dict) -> str:
+    """``controller.h`` for a ``kind = "actor_critic"`` document: the same entry point
+    ``imqelm_force``, computed as ``baselines.adhdp.act_greedy`` does."""
+    a = {k: np.asarray(v, np.float32) for k, v in doc["actor"].items()}
+    c = {k: np.asarray(v, np.float32) for k, v in doc["critic"].items()}
+    p = doc["provenance"]
+    lines = [
+        f"/* IM-Q-ELM controller: {FORMAT} version {doc['format_version']} (docs/export.md),",
+        " * kind actor_critic (the actor-critic reading; Si & Wang 2001's nets, no biases).",
+        f" * {p['algorithm']}, run {p['run_index']}, seed {p['seed']}, "
+        f"{'succeeded' if p['succeeded'] else 'UNSUCCESSFUL run'}; policy {doc['policy']}.",
+        " * obs = {theta [rad], theta_dot [rad/s], x [m], x_dot [m/s]};",
+        " * imqelm_force(obs) returns the driving force in newtons (equal wheel torques",
+        " * F R / 2). C99, header only; link with -lm. Generated by imqelm_jax.export. */",
+        "#ifndef IMQELM_CONTROLLER_H",
+        "#define IMQELM_CONTROLLER_H",
+        "",
+        "#include <math.h>",
+        "",
+        f"#define IMQELM_FORMAT_VERSION {doc['format_version']}",
+        "#define IMQELM_KIND_ACTOR_CRITIC 1",
+        f"#define IMQELM_N_HIDDEN {a['w2'].shape[0]}",
+        f"#define IMQELM_N_CRITIC_HIDDEN {c['w2'].shape[0]}",
+        "#define IMQELM_N_LEVELS 2",
+        "",
+        f"static const float imqelm_max_force = {_c(doc['max_force_N'])}; /* N */",
+        f"static const float imqelm_dt = {_c(doc['env']['dt'])}; /* s */",
+        _c_array("imqelm_obs_scale", np.asarray(doc["obs_scale"], np.float32)).rstrip(),
+        "/* [level where u < 0, level where u >= 0], fractions of imqelm_max_force */",
+        _c_array("imqelm_force_levels", np.asarray(doc["force_levels"], np.float32)).rstrip(),
+        "/* action net 4-n-1: u = g(g(x W1) . w2), x = obs / obs_scale */",
+        _c_array("imqelm_actor_w1", a["w1"]).rstrip(),
+        _c_array("imqelm_actor_w2", a["w2"]).rstrip(),
+        "/* critic net 5-n-1: J = g([x, u] V1) . v2 (linear output) */",
+        _c_array("imqelm_critic_w1", c["w1"]).rstrip(),
+        _c_array("imqelm_critic_w2", c["w2"]).rstrip(),
+        "",
+        "static inline float imqelm_activation(float z) {",
+        f"    return {_C_ACT[doc['activation']]};",
+        "}",
+        "",
+        "/* the action net's continuous output u in (-1, 1) */",
+        "static inline float imqelm_actor_u(const float obs[4]) {",
+        "    float x[4], y = 0.0f;",
+        "    int i, j;",
+        "    for (i = 0; i < 4; ++i) x[i] = obs[i] / imqelm_obs_scale[i];",
+        "    for (j = 0; j < IMQELM_N_HIDDEN; ++j) {",
+        "        float z = 0.0f;",
+        "        for (i = 0; i < 4; ++i) z += x[i] * imqelm_actor_w1[i][j];",
+        "        y += imqelm_activation(z) * imqelm_actor_w2[j];",
+        "    }",
+        "    return imqelm_activation(y);",
+        "}",
+        "",
+        "/* the critic's J(s, u); training feeds it the actor's u, not the level */",
+        "static inline float imqelm_critic_value(const float obs[4], float u) {",
+        "    float x[5], v = 0.0f;",
+        "    int i, j;",
+        "    for (i = 0; i < 4; ++i) x[i] = obs[i] / imqelm_obs_scale[i];",
+        "    x[4] = u;",
+        "    for (j = 0; j < IMQELM_N_CRITIC_HIDDEN; ++j) {",
+        "        float z = 0.0f;",
+        "        for (i = 0; i < 5; ++i) z += x[i] * imqelm_critic_w1[i][j];",
+        "        v += imqelm_activation(z) * imqelm_critic_w2[j];",
+        "    }",
+        "    return v;",
+        "}",
+        "",
+        "/* index into imqelm_force_levels: 1 where u >= 0, else 0 */",
+        "static inline int imqelm_level_index(const float obs[4]) {",
+        "    return imqelm_actor_u(obs) >= 0.0f ? 1 : 0;",
+        "}",
+        "",
+        "/* the controller: driving force in newtons for obs = {theta, theta_dot, x, x_dot} */",
+        "static inline float imqelm_force(const float obs[4]) {",
+        "    return imqelm_force_levels[imqelm_level_index(obs)] * imqelm_max_force;",
+        "}",
+        "",
+        "#endif /* IMQELM_CONTROLLER_H */",
+        "",
+    ]
+    return "\n".join(lines)
+
+
 # ------------------------------------------------------------------ writing
 
 
@@ -348,8 +548,12 @@ def write(out_dir, doc: dict, force: bool = False) -> list[Path]:
     if out.exists() and not out.is_dir():
         raise ExportError(f"{out}: exists and is not a folder")
     out.mkdir(parents=True, exist_ok=True)
-    arrays = {f"{net}_{f}": np.asarray(doc[net][f], np.float32)
-              for net in ("q", "actor") for f in ("w", "b", "beta")}
+    if doc.get("kind") == "actor_critic":
+        arrays = {f"{net}_{f}": np.asarray(doc[net][f], np.float32)
+                  for net in ("actor", "critic") for f in ("w1", "w2")}
+    else:
+        arrays = {f"{net}_{f}": np.asarray(doc[net][f], np.float32)
+                  for net in ("q", "actor") for f in ("w", "b", "beta")}
     arrays["obs_scale"] = np.asarray(doc["obs_scale"], np.float32)
     arrays["force_levels"] = np.asarray(doc["force_levels"], np.float32)
     arrays["max_force_N"] = np.asarray(doc["max_force_N"], np.float32)
@@ -371,15 +575,28 @@ def write(out_dir, doc: dict, force: bool = False) -> list[Path]:
     return written
 
 
-def export(results_dir, algo: str, out_dir, run: int | None = None, force: bool = False,
-           allow_unsuccessful: bool = False) -> dict:
-    """Reads the sweep in ``results_dir`` and exports run ``run`` of ``algo`` (default: the
-    first successful run). Returns the controller document."""
+def export(results_dir, algo: str | None, out_dir, run: int | None = None,
+           force: bool = False, allow_unsuccessful: bool = False) -> dict:
+    """Reads the sweep in ``results_dir`` and exports run ``run`` (default: the first
+    successful run) of ``algo`` (default: :func:`default_algo`). Returns the controller
+    document."""
     results = load_results(results_dir)
-    runs = load_runs(results_dir, algo)
-    where = str(Path(results_dir) / f"runs_{algo}.npz")
-    r = choose_run(runs, run, allow_unsuccessful, where)
-    doc = build(results, runs, algo, r, str(results_dir))
+    skipped = []
+    if algo is None:
+        algo, skipped = default_algo(results_dir, results)
+    try:
+        runs = load_runs(results_dir, algo)
+        where = str(Path(results_dir) / f"runs_{algo}.npz")
+        r = choose_run(runs, run, allow_unsuccessful, where)
+        doc = build(results, runs, algo, r, str(results_dir))
+    except ExportError as e:
+        others = [a for a in skipped if a != algo]
+        if not others:
+            raise
+        # e.g. runs files of the actor-critic reading from before save_runs kept its nets
+        raise ExportError(f"{e} (default --algo {algo}; passed over "
+                          f"{', '.join(others)}: runs files unreadable or without "
+                          "networks, from an older benchmarks.sweep?)") from None
     if Path(out_dir).exists() and not force:  # checked before anything is written
         raise ExportError(f"{out_dir}: already exists; pass --force to overwrite, or choose "
                           "another --out")
@@ -392,7 +609,9 @@ def main(argv=None) -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--from", dest="src", required=True, metavar="RESULTS_DIR",
                     help="a benchmarks.sweep output folder (results.json, runs_*.npz)")
-    ap.add_argument("--algo", default="im-q-elm", help="algorithm (default im-q-elm)")
+    ap.add_argument("--algo", default=None,
+                    help="algorithm (default: the first in results.json with exportable "
+                         "networks and a successful run)")
     ap.add_argument("--run", type=int, default=None, metavar="I",
                     help="run index (default: the first successful run)")
     ap.add_argument("--out", required=True, metavar="DIR", help="new output folder")
@@ -407,8 +626,8 @@ def main(argv=None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     p = doc["provenance"]
-    print(f"exported {p['algorithm']} run {p['run_index']} "
-          f"({'succeeded' if p['succeeded'] else 'unsuccessful'}) to {args.out}: "
+    print(f"exported {p['algorithm']} run {p['run_index']} ({doc['kind']}, "
+          f"{'succeeded' if p['succeeded'] else 'unsuccessful'}) to {args.out}: "
           "controller.json, controller.npz, controller.h")
     return 0
 

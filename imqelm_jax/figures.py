@@ -28,8 +28,9 @@ from pathlib import Path
 
 import numpy as np
 
-MAIN = "im-q-elm"
-PLAIN = "q-elm"
+#: (IM, plain) pairs in order of preference for the main figures: the headline reading
+#: first (the "paper" preset's), then the Q reading
+PAIRS = (("im-elm-ac", "elm-ac"), ("im-q-elm", "q-elm"))
 _COLORS = {"im-q-elm": "C0", "q-elm": "C1", "ase-ace": "C2", "adhdp": "C3"}
 _STATE_UNITS = (("theta", r"$\theta$", "rad"), ("theta_dot", r"$\dot\theta$", "rad/s"),
                 ("x", "$x$", "m"), ("x_dot", r"$\dot x$", "m/s"))
@@ -167,7 +168,7 @@ def _make(plt, results: dict, runs: dict, out_dir: Path) -> list[str]:
     env = results.get("env", "twip")
     written: list[str] = []
     nseeds = {k: len(v["success"]) for k, v in runs.items()}
-    main = MAIN if MAIN in runs else next(iter(runs))
+    main, plain = next(((a, b) for a, b in PAIRS if a in runs), (next(iter(runs)), None))
     rm = runs[main]
     has_trace = "trial_trace" in rm and "train_trace" in rm
 
@@ -254,10 +255,13 @@ def _make(plt, results: dict, runs: dict, out_dir: Path) -> list[str]:
     if "train_trace" in rm:
         value_error([main], f"Fig. 6: evaluation function and TD error of {main}",
                     "fig6_value_error")
-    if MAIN in runs and PLAIN in runs and "train_trace" in runs[PLAIN]:
-        value_error([MAIN, PLAIN],
-                    ("Fig. 8: evaluation function, IM-Q-ELM vs plain RL (q-elm)",
-                     "Fig. 9: TD error, IM-Q-ELM vs plain RL (q-elm)"),
+    # Figs. 8, 9: IM against plain RL and against every other learner of the sweep
+    others = [n for n in runs if n not in (main, plain) and "train_trace" in runs[n]]
+    if plain in runs and "train_trace" in runs[plain]:
+        names = [main, plain, *others]
+        vs = f"{plain} (plain RL)" + (f", {', '.join(others)}" if others else "")
+        value_error(names, (f"Fig. 8: evaluation function, {main} vs {vs}",
+                            f"Fig. 9: TD error, {main} vs {vs}"),
                     "fig8_value_compare", "fig9_error_compare")
 
     # ---- trial length against trial number

@@ -54,7 +54,10 @@ def fallen_value(gamma: float) -> float:
     Why not 0, the usual terminal value: with r <= 0 a zero-valued fall would be the best
     thing to do whenever the body is outside the band (falling would end the -1s), and a
     learner that is right about its values would learn to fall."""
-    return -1.0 / (1.0 - gamma) if gamma < 1.0 else -1e6
+    if isinstance(gamma, (int, float)):
+        return -1.0 / (1.0 - gamma) if gamma < 1.0 else -1e6
+    # a traced gamma (a grid point): the same values, without a Python branch
+    return -1.0 / jnp.maximum(1.0 - gamma, 1e-6)
 
 
 def q_target(

@@ -1,4 +1,6 @@
-"""A standalone NumPy evaluator for an exported IM-Q-ELM controller (``docs/export.md``).
+"""A standalone NumPy evaluator for an exported IM-Q-ELM controller (``docs/export.md``):
+either kind, the Q reading's ELMs (``kind = "q_elm"``, :class:`Controller`) or the
+actor-critic reading's nets (``kind = "actor_critic"``, :class:`ActorCriticController`).
 
 Depends on NumPy and the standard library only: it imports no JAX (and nothing else of this
 project), so it can be copied next to a ``controller.json`` / ``controller.npz`` and used
@@ -24,7 +26,10 @@ from pathlib import Path
 import numpy as np
 
 FORMAT = "imqelm-controller"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2 added the required field "kind" (and kind "actor_critic")
+#: the versions this reader loads; a version-1 file has no "kind" and is a "q_elm" one
+SUPPORTED_VERSIONS = (1, 2)
+KINDS = ("q_elm", "actor_critic")
 OBS_NAMES = ("theta", "theta_dot", "x", "x_dot")
 OBS_UNITS = ("rad", "rad/s", "m", "m/s")
 _F32 = np.float32
@@ -72,6 +77,7 @@ class Controller:
     actor_beta: np.ndarray  # (n + 1, 1)
     env: dict
     meta: dict
+    kind: str = "q_elm"
 
     def scaled(self, obs) -> np.ndarray:
         obs = np.asarray(obs, _F32).reshape(4)
@@ -109,7 +115,58 @@ class Controller:
         return float(_F32(self.level(obs)) * _F32(self.max_force))
 
 
+@dataclass(frozen=True)
+class ActorCriticController:
+    """A loaded ``kind = "actor_critic"`` controller: the greedy policy of
+    ``baselines.adhdp.act_greedy`` (Si & Wang 2001's action net, bias-free):
+    ``u = g(g(s W1) . w2)``, level ``force_levels[1]`` (+1) where ``u >= 0`` else
+    ``force_levels[0]`` (-1); ``force(obs)`` in newtons."""
+
+    obs_scale: np.ndarray  # (4,)
+    force_levels: np.ndarray  # (2,): [level where u < 0, level where u >= 0]
+    max_force: float  # N
+    activation: str  # g, on the hidden and the output unit of the actor
+    actor_w1: np.ndarray  # (4, h)
+    actor_w2: np.ndarray  # (h,)
+    critic_w1: np.ndarray  # (5, h)
+    critic_w2: np.ndarray  # (h,)
+    env: dict
+    meta: dict
+    kind: str = "actor_critic"
+    policy: str = "actor_sign"
+
+    def scaled(self, obs) -> np.ndarray:
+        obs = np.asarray(obs, _F32).reshape(4)
+        return (obs / self.obs_scale).astype(_F32)
+
+    def actor_u(self, obs) -> float:
+        """The action net's continuous output u in (-1, 1)."""
+        h = activate(np.sum(self.scaled(obs)[:, None] * self.actor_w1, axis=0),
+                     self.activation)
+        return float(activate(np.sum(h * self.actor_w2), self.activation))
+
+    def critic_value(self, obs, u: float | None = None) -> float:
+        """The critic's J(s, u) (linear output); ``u`` defaults to the actor's output, as
+        in training (the critic sees the continuous u, not the applied level)."""
+        u = self.actor_u(obs) if u is None else u
+        x = np.concatenate([self.scaled(obs), np.asarray([u], _F32)])
+        h = activate(np.sum(x[:, None] * self.critic_w1, axis=0), self.activation)
+        return float(np.sum(h * self.critic_w2))
+
+    def level_index(self, obs) -> int:
+        """1 where u >= 0, else 0 (``adhdp._level``; u = 0 counts as positive)."""
+        return int(self.actor_u(obs) >= 0.0)
+
+    def level(self, obs) -> float:
+        return float(self.force_levels[self.level_index(obs)])
+
+    def force(self, obs) -> float:
+        """The driving force in newtons for observation [theta, theta_dot, x, x_dot]."""
+        return float(_F32(self.level(obs)) * _F32(self.max_force))
+
+
 _ARRAYS = {"q_w": 2, "q_b": 1, "q_beta": 2, "actor_w": 2, "actor_b": 1, "actor_beta": 2}
+_AC_ARRAYS = {"actor_w1": 2, "actor_w2": 1, "critic_w1": 2, "critic_w2": 1}
 
 
 def _check_doc(doc, where: str) -> None:
@@ -117,15 +174,71 @@ def _check_doc(doc, where: str) -> None:
         raise FormatError(f"{where}: not an {FORMAT} file (field 'format' is "
                           f"{doc.get('format') if isinstance(doc, dict) else None!r})")
     v = doc.get("format_version")
-    if v != FORMAT_VERSION:
+    if v not in SUPPORTED_VERSIONS or isinstance(v, bool):
         raise FormatError(f"{where}: format_version {v!r} is not supported (this reader: "
-                          f"{FORMAT_VERSION})")
+                          f"{', '.join(map(str, SUPPORTED_VERSIONS))})")
 
 
-def from_dict(doc: dict, arrays: dict | None = None, where: str = "controller") -> Controller:
-    """A Controller from the parsed ``controller.json``; ``arrays`` (e.g. from
-    ``controller.npz``) replaces the JSON's lists when given."""
+def doc_kind(doc: dict, where: str = "controller") -> str:
+    """The controller kind of a checked document: version 1 predates ``kind`` and only
+    had the Q reading."""
+    if doc["format_version"] == 1:
+        return "q_elm"
+    kind = doc.get("kind")
+    if kind not in KINDS:
+        raise FormatError(f"{where}: field 'kind' is {kind!r}, expected one of "
+                          f"{', '.join(KINDS)}")
+    return kind
+
+
+def _array_names(kind: str) -> dict:
+    return _AC_ARRAYS if kind == "actor_critic" else _ARRAYS
+
+
+def _ac_from_dict(doc: dict, arrays: dict | None, where: str) -> ActorCriticController:
+    try:
+        src = arrays if arrays is not None else {
+            f"{net}_{f}": doc[net][f] for net in ("actor", "critic") for f in ("w1", "w2")}
+        arr = {k: np.asarray(src[k], _F32) for k in _AC_ARRAYS}
+        for k, nd in _AC_ARRAYS.items():
+            if arr[k].ndim != nd or arr[k].size == 0:
+                raise FormatError(f"{where}: {k} must be a non-empty array of {nd} "
+                                  f"dimensions, got shape {arr[k].shape}")
+        # the actor and the critic may differ in width (they never do in training)
+        want = {"actor_w1": (4, arr["actor_w2"].shape[0]),
+                "critic_w1": (5, arr["critic_w2"].shape[0])}
+        for k, shape in want.items():
+            if arr[k].shape != shape:
+                raise FormatError(f"{where}: {k} has shape {arr[k].shape}, expected {shape}")
+        ctl = ActorCriticController(
+            obs_scale=np.asarray(doc["obs_scale"], _F32),
+            force_levels=np.asarray(doc["force_levels"], _F32),
+            max_force=float(doc["max_force_N"]),
+            activation=str(doc["activation"]),
+            env=dict(doc["env"]),
+            meta={k: doc[k] for k in ("provenance", "format_version") if k in doc},
+            policy=str(doc["policy"]),
+            **arr,
+        )
+    except KeyError as e:
+        raise FormatError(f"{where}: missing field {e.args[0]!r}") from None
+    if ctl.policy != "actor_sign":
+        raise FormatError(f"{where}: unknown policy {ctl.policy!r} for kind actor_critic "
+                          "(expected 'actor_sign')")
+    activate(np.zeros(1, _F32), ctl.activation)
+    if ctl.obs_scale.shape != (4,) or ctl.force_levels.shape != (2,):
+        raise FormatError(f"{where}: obs_scale must hold 4 numbers and force_levels 2 "
+                          "(kind actor_critic)")
+    return ctl
+
+
+def from_dict(doc: dict, arrays: dict | None = None,
+              where: str = "controller") -> Controller | ActorCriticController:
+    """A controller from the parsed ``controller.json`` (its ``kind`` picks the class);
+    ``arrays`` (e.g. from ``controller.npz``) replaces the JSON's lists when given."""
     _check_doc(doc, where)
+    if doc_kind(doc, where) == "actor_critic":
+        return _ac_from_dict(doc, arrays, where)
     try:
         src = arrays if arrays is not None else {
             f"{net}_{f}": doc[net][f] for net in ("q", "actor") for f in ("w", "b", "beta")}
@@ -164,9 +277,9 @@ def from_dict(doc: dict, arrays: dict | None = None, where: str = "controller") 
     return ctl
 
 
-def load(path) -> Controller:
-    """Loads ``controller.json`` (or the folder holding it). If a ``controller.npz`` lies
-    beside it, its arrays are used (they are the same numbers, stored exactly)."""
+def load(path) -> Controller | ActorCriticController:
+    """Loads ``controller.json`` (or the folder holding it), either kind. If a
+    ``controller.npz`` lies beside it, its arrays are used (the same numbers, exactly)."""
     path = Path(path)
     if path.is_dir():
         path = path / "controller.json"
@@ -176,14 +289,20 @@ def load(path) -> Controller:
         doc = json.loads(path.read_text())
     except (OSError, ValueError) as e:
         raise FormatError(f"{path}: cannot read controller JSON ({e})") from None
+    _check_doc(doc, str(path))  # before the npz: its array names depend on the kind
+    names = _array_names(doc_kind(doc, str(path)))
     npz = path.with_suffix(".npz")
     arrays = None
     if npz.exists():
-        with np.load(npz, allow_pickle=False) as d:
-            arrays = {k: d[k] for k in _ARRAYS if k in d.files}
-        if len(arrays) != len(_ARRAYS):
+        try:
+            with np.load(npz, allow_pickle=False) as d:
+                arrays = {k: d[k] for k in names if k in d.files}
+        except Exception as e:  # a damaged zip raises BadZipFile, EOFError, zlib.error, ...
+            raise FormatError(f"{npz}: not a readable .npz (truncated or corrupt? "
+                              f"{type(e).__name__}: {e})") from None
+        if len(arrays) != len(names):
             raise FormatError(f"{npz}: missing arrays "
-                              f"{sorted(set(_ARRAYS) - set(arrays))}")
+                              f"{sorted(set(names) - set(arrays))}")
     return from_dict(doc, arrays, str(path))
 
 
@@ -271,8 +390,8 @@ def initial_state(env: dict, rng: np.random.Generator) -> np.ndarray:
     return (rng.uniform(-1.0, 1.0, 6).astype(_F32) * half).astype(_F32)
 
 
-def run_trial(ctl: Controller, y0=None, max_steps: int = 1500, env: dict | None = None,
-              seed: int = 0) -> dict:
+def run_trial(ctl: Controller | ActorCriticController, y0=None, max_steps: int = 1500,
+              env: dict | None = None, seed: int = 0) -> dict:
     """One trial of ``ctl`` on the NumPy robot from ``y0`` (6 numbers; default: a reset
     state drawn with ``seed``) until it falls or ``max_steps``. Returns ``states``
     (T + 1, 6), ``forces`` (T,) in N, ``rewards`` (T,), ``steps`` T, ``fell``, ``time_s``."""

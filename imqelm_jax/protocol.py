@@ -16,6 +16,7 @@ run i's own counters, run i's result does not depend on the batch it is in.
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any, NamedTuple
 
 import chex
@@ -49,6 +50,26 @@ class RunState(NamedTuple):
     trial_lengths: chex.Array  # (max_failures + 1,) steps of each trial, -1 if not run
     train_trace: chex.Array  # (trace_steps, len(TRAIN_TRACE))
     trial_trace: chex.Array  # (trace_steps, len(TRIAL_TRACE)) of the latest trial
+    #: this run's values of the agent config fields a grid varies ({} outside a grid):
+    #: traced, so a whole grid of them shares one compile (:data:`TRACEABLE`)
+    hyper: dict
+
+
+#: agent config fields that may be per-run traced values instead of compile-time
+#: constants (the agent code uses them only in arithmetic, never in Python branches)
+TRACEABLE = ("xi", "eta", "lam", "gamma", "kappa")
+
+
+def traceable_fields(agent_cfg) -> tuple[str, ...]:
+    """The :data:`TRACEABLE` fields this algorithm's config has."""
+    return tuple(f for f in TRACEABLE if f in agent_cfg.__dataclass_fields__)
+
+
+def _run_cfg(cfg: Config, hyper: dict) -> Config:
+    """``cfg`` with this run's traced grid values in place of the agent's constants."""
+    if not hyper:
+        return cfg
+    return dataclasses.replace(cfg, agent=dataclasses.replace(cfg.agent, **hyper))
 
 
 def env_params(cfg: Config):
@@ -63,10 +84,39 @@ def _reset_key(key, failures):
     return jax.random.fold_in(jax.random.fold_in(key, 1), failures)
 
 
-def init_run(key: chex.PRNGKey, cfg: Config, params=None) -> RunState:
-    """Run state before the first step: agent drawn from ``key``, first initial state."""
+def level_to_force(level: chex.Array, params) -> chex.Array:
+    """An agent's force level (a fraction of the action set's range, ``[-1, 1]``) as the
+    env's action: the driving force in N. The one place this mapping lives, so that
+    evaluations (:mod:`imqelm_jax.robustness`) drive the robot as training did."""
+    return level * params.max_force
+
+
+# --- domain randomisation (``protocol.randomise_params``) ----------------------------------
+def run_params(key: chex.PRNGKey, cfg: Config, params):
+    """The robot run ``key`` trains on: ``params`` itself when
+    ``protocol.randomise_params`` is 0 (the default: nothing changes), else ``params`` with
+    the body mass, axle-to-CoM distance, wheel radius and friction each scaled by its own
+    factor drawn once, uniform in ``[1 - w, 1 + w]``, from ``fold_in(key, 3)`` (a stream no
+    other draw of the run uses), inertias rescaled consistently (``envs.twip.scaled_params``).
+    A pure function of the run's key, so run i stays a function of its key and config, and
+    a resumed run sees the same robot."""
+    w = cfg.protocol.randomise_params
+    if w == 0:
+        return params
+    from envs import twip  # validate() allows randomisation on the robot only
+
+    f = jax.random.uniform(jax.random.fold_in(key, 3), (4,), jnp.float32, 1.0 - w, 1.0 + w)
+    return twip.scaled_params(params, m=f[0], L=f[1], R=f[2], friction=f[3])
+
+
+def init_run(key: chex.PRNGKey, cfg: Config, params=None, hyper=None) -> RunState:
+    """Run state before the first step: agent drawn from ``key``, first initial state.
+    ``hyper`` ({field: scalar}, fields in :data:`TRACEABLE`) overrides agent config fields
+    for this run, as traced values."""
+    hyper = {} if hyper is None else {k: jnp.asarray(v, jnp.float32) for k, v in hyper.items()}
+    cfg = _run_cfg(cfg, hyper)
     env, default = env_params(cfg)
-    params = default if params is None else params
+    params = run_params(key, cfg, default if params is None else params)
     p = cfg.protocol
     obs, env_state = env.reset(_reset_key(key, 0), params)
     return RunState(
@@ -85,6 +135,7 @@ def init_run(key: chex.PRNGKey, cfg: Config, params=None) -> RunState:
         trial_lengths=jnp.full((p.max_failures + 1,), -1, jnp.int32),
         train_trace=jnp.zeros((p.trace_steps, len(TRAIN_TRACE)), jnp.float32),
         trial_trace=jnp.zeros((p.trace_steps, len(TRIAL_TRACE)), jnp.float32),
+        hyper=hyper,
     )
 
 
@@ -97,7 +148,7 @@ def _step(rs: RunState, u: chex.Array, cfg: Config, params):
     active = ~rs.done
     obs = rs.obs
     idx, level = agent_lib.act(rs.agent, obs, u, a_cfg)
-    force = level * params.max_force
+    force = level_to_force(level, params)
     next_obs, next_env_state, r_ex, fell, info = env.step(rs.key, rs.env_state, force, params)
     agent, si, record = agent_lib.observe(rs.agent, obs, idx, r_ex, next_obs, fell, active, a_cfg)
 
@@ -148,6 +199,7 @@ def _step(rs: RunState, u: chex.Array, cfg: Config, params):
         trial_lengths=trial_lengths,
         train_trace=train_trace,
         trial_trace=trial_trace,
+        hyper=rs.hyper,
     )
     small = lambda a, b: jnp.where(active, a, b)  # noqa: E731
     return record, new._replace(
@@ -168,8 +220,10 @@ def _chunk(rs: RunState, chunk_index: chex.Array, cfg: Config, params) -> RunSta
     """Advances one run by ``chunk_steps`` steps: blocks of ``solve_every`` steps, each
     followed by the closed-form solve. Random numbers are drawn once per chunk, as a block,
     from ``fold_in(key, 2, chunk_index)``: one counter-based draw instead of one per step."""
+    cfg = _run_cfg(cfg, rs.hyper)
     p, a_cfg = cfg.protocol, cfg.agent
     agent_lib = algorithms.get(cfg.algo).module
+    params = run_params(rs.key, cfg, params)  # once per chunk: the run's own robot
     n_solves = p.chunk_steps // a_cfg.solve_every
     ck = jax.random.fold_in(jax.random.fold_in(rs.key, 2), chunk_index)
     uniforms = jax.random.uniform(jax.random.fold_in(ck, 0), (n_solves, a_cfg.solve_every))
@@ -195,7 +249,7 @@ def _chunk(rs: RunState, chunk_index: chex.Array, cfg: Config, params) -> RunSta
 
 
 class Runner(NamedTuple):
-    init: Any  # keys (B,) -> batched RunState
+    init: Any  # keys (B,), optional hyper {field: (B,)} -> batched RunState
     chunk: Any  # (batched RunState, chunk_index) -> batched RunState (jitted)
     cfg: Config
     compiled: dict  # batch size -> ahead-of-time compiled chunk
@@ -258,7 +312,17 @@ def make_runner(cfg: Config, params=None, devices=None) -> Runner:
     _, default = env_params(cfg)
     params = default if params is None else params
     devs = _devices(devices)
-    init = jax.jit(jax.vmap(lambda k: init_run(k, cfg, params)))
+    init_jit = jax.jit(jax.vmap(lambda k, h: init_run(k, cfg, params, h)))
+
+    def init(keys, hyper=None):
+        """``hyper``: {field: (B,) values} of :func:`traceable_fields`, one per run."""
+        hyper = {} if hyper is None else dict(hyper)
+        bad = set(hyper) - set(traceable_fields(cfg.agent))
+        if bad:
+            raise ValueError(f"hyper: {sorted(bad)} cannot be traced; traceable fields of "
+                             f"{cfg.algo}: {traceable_fields(cfg.agent)}")
+        return init_jit(keys, {k: jnp.asarray(v, jnp.float32) for k, v in hyper.items()})
+
     body = jax.vmap(lambda rs, i: _chunk(rs, i, cfg, params), in_axes=(0, None))
     if len(devs) == 1:
         chunk = jax.jit(body, donate_argnums=0)

@@ -56,7 +56,7 @@ from imqelm_jax import config as C
 from imqelm_jax import stats
 from imqelm_jax.protocol import env_params
 
-base = C.with_overrides(C.preset("paper"), OVERRIDES)
+base = C.with_overrides(C.preset("q-reading"), OVERRIDES)
 dt = float(env_params(base)[1].dt)  # control period, s
 cfgs = {algo: C.validate(C.for_algo(base, algo)) for algo in ("im-q-elm", "q-elm")}
 p = base.protocol

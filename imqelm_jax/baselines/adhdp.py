@@ -47,7 +47,7 @@ import optax
 
 from imqelm_jax import motivation
 from imqelm_jax.agent import StepInfo
-from imqelm_jax.config import ConfigError, _check_int, _check_number
+from imqelm_jax.config import ConfigError, _check_bool, _check_int, _check_number, _check_tuple
 
 OBS_SIZE = 4
 
@@ -107,14 +107,16 @@ def validate(cfg: ADHDPConfig, prefix: str = "agent.") -> ADHDPConfig:
     _check_number(p + "action_tol", cfg.action_tol, 0.0, 1e6)
     _check_number(p + "critic_weight_clip", cfg.critic_weight_clip, 0.0, 1e6)
     _check_number(p + "init_range", cfg.init_range, 0.0, 1e3, lo_open=True)
-    if len(cfg.obs_scale) != OBS_SIZE:
-        raise ConfigError(f"{p}obs_scale must hold 4 positive numbers, got {cfg.obs_scale!r}")
+    _check_tuple(p + "obs_scale", cfg.obs_scale, OBS_SIZE, OBS_SIZE)
     for i, s in enumerate(cfg.obs_scale):
         _check_number(f"{p}obs_scale[{i}]", s, 0.0, 1e6, lo_open=True)
     _check_number(p + "explore", cfg.explore, 0.0, 1.0)
     if not isinstance(cfg.reinit_when_stuck, bool):
         raise ConfigError(f"{p}reinit_when_stuck must be true or false, "
                           f"got {cfg.reinit_when_stuck!r}")
+    # both switch code paths at trace time, where a truthy string would pass unnoticed
+    _check_bool(p + "freeze_hidden", cfg.freeze_hidden)
+    _check_bool(p + "intrinsic", cfg.intrinsic)
     _check_int(p + "stuck_history", cfg.stuck_history, 2, 1000)
     _check_int(p + "stuck_diff", cfg.stuck_diff, 0, 1_000_000)
     _check_int(p + "solve_every", cfg.solve_every, 1, 1_000_000)
@@ -265,11 +267,12 @@ def observe(state: ADHDPState, obs, action, r_ex, next_obs, terminal, active,
 
     # critic cycles at x(t): e_c = gamma J(t) - (J(t-1) - r(t)), through J(t), u fixed
     u = action_value(state.actor, x)
-    xi = cfg.xi if cfg.intrinsic else 0.0
-    if xi != 0.0:  # eq. 6 with eq. 1 on the evaluation of the state reached
+    # branch on the static switch only: xi, eta, lam may be traced grid values
+    if cfg.intrinsic:  # eq. 6 with eq. 1 on the evaluation of the state reached
         h = motivation.orientation(critic_value(state.critic, x, u), cfg.lam)
-        r = motivation.reward(h, r, xi, cfg.eta)
+        r = motivation.reward(h, r, cfg.xi, cfg.eta)
     else:
+        h = jnp.zeros((), f32)
         r = cfg.eta * r
     target = j_prev - r
 
@@ -302,9 +305,8 @@ def observe(state: ADHDPState, obs, action, r_ex, next_obs, terminal, active,
         trial_t=n,
     )
     new = jax.tree.map(lambda a, b: jnp.where(active, a, b), new, state)
-    zero = jnp.zeros((), f32)
-    info = StepInfo(v=critic_value(state.critic, x, u).astype(f32), h=zero,
-                    big_r=zero, td=e0.astype(f32), r_in=zero)
+    info = StepInfo(v=critic_value(state.critic, x, u).astype(f32), h=h.astype(f32),
+                    big_r=r.astype(f32), td=e0.astype(f32), r_in=h.astype(f32))
     return new, info, Record(e_c=e0.astype(f32), critic_cycles=c_cycles,
                              action_cycles=a_cycles)
 

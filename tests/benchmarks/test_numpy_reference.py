@@ -199,7 +199,7 @@ CASES = {
 def test_trajectory_matches_the_protocol(case):
     n = 320
     seed, success_steps = CASES[case]["seed"], CASES[case]["success_steps"]
-    cfg = C.preset("paper")
+    cfg = C.preset("q-reading")
     cfg = replace(cfg, agent=replace(cfg.agent, replay_size=128, ridge=0.1),
                   protocol=replace(cfg.protocol, chunk_steps=n, trace_steps=n, max_failures=n,
                                    success_steps=success_steps))

@@ -8,7 +8,7 @@ from imqelm_jax import config as C
 @pytest.fixture
 def small_cfg():
     """A configuration small enough for tests: short success criterion and budget."""
-    cfg = C.preset("paper")
+    cfg = C.preset("q-reading")
     return replace(
         cfg,
         agent=replace(cfg.agent, replay_size=256, solve_every=64),

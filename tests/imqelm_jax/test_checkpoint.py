@@ -26,3 +26,30 @@ def test_restored_agents_act_exactly_as_before(small_cfg, tmp_path):
 def test_missing_checkpoint_names_the_folder(tmp_path):
     with pytest.raises(checkpoint.CheckpointError, match="no finished checkpoint"):
         checkpoint.restore(tmp_path / "nothing", {"x": jnp.zeros(2)})
+
+
+def test_latest_skips_half_written_and_half_deleted_steps(tmp_path):
+    """A kill mid-save leaves orbax's temporary folder; a kill while orbax deletes an old
+    step (or a copy cut short) leaves a step folder without its commit file. Neither may be
+    resumed from: the newest whole step is."""
+    import shutil
+
+    d = tmp_path / "ck"
+    checkpoint.save(d, {"x": np.arange(3.0)}, 2, {"note": "good"})
+    shutil.copytree(d / "2" / "meta", d / "3.orbax-checkpoint-tmp-1700000000000000" / "meta")
+    shutil.copytree(d / "2", d / "4")
+    (d / "4" / checkpoint.COMMIT_FILE).unlink()
+    shutil.rmtree(d / "4" / "state")
+    assert checkpoint.latest(d) == 2
+    assert checkpoint.read_meta(d)["next_chunk"] == 2
+    back, next_chunk, _ = checkpoint.restore(d, {"x": np.zeros(3)})
+    assert next_chunk == 2
+    np.testing.assert_array_equal(back["x"], np.arange(3.0))
+    # and saving on from there works beside the leftovers
+    checkpoint.save(d, {"x": np.ones(3)}, 5, {"note": "next"})
+    assert checkpoint.latest(d) == 5
+
+
+def test_read_meta_of_no_checkpoint_is_none(tmp_path):
+    assert checkpoint.read_meta(tmp_path / "nothing") is None
+    assert checkpoint.read_meta(tmp_path) is None

@@ -35,9 +35,17 @@ def test_ablation_is_the_same_agent_with_im_off():
 
 
 def test_paper_preset_values():
-    a = C.preset("paper").agent
-    assert (a.gamma, a.kappa, a.n_hidden) == (0.86, 0.92, 8)
-    C.validate(C.preset("paper"))
+    paper = C.preset("paper")  # the headline: the ELM actor-critic reading
+    a = paper.agent
+    assert paper.algo == "im-elm-ac"
+    assert (a.gamma, a.n_hidden, a.reward, a.freeze_hidden) == (0.86, 8, "band", True)
+    C.validate(paper)
+    q = C.preset("q-reading").agent
+    assert (q.gamma, q.kappa, q.n_hidden) == (0.86, 0.92, 8)
+    C.validate(C.preset("q-reading"))
+    # each algorithm of the sweep gets its reading's config from the one preset
+    assert C.for_algo(paper, "im-q-elm").agent == replace(q, intrinsic=True)
+    assert C.for_algo(paper, "elm-ac").agent == replace(a, intrinsic=False)
 
 
 def test_overrides_and_round_trip():

@@ -25,6 +25,8 @@ def test_reading_stays_within_the_paper_structure():
 
 def test_hidden_layers_stay_fixed_and_output_weights_learn():
     cfg = _cfg("im-elm-ac", max_failures=3, success_steps=500)
+    # without the preset's re-draw when learning stalls (which replaces the hidden layers)
+    cfg = replace(cfg, agent=replace(cfg.agent, reinit_when_stuck=False))
     runner = P.make_runner(cfg)
     keys = jax.random.split(jax.random.PRNGKey(0), 2)
     start = runner.init(keys)
@@ -44,3 +46,17 @@ def test_learning_regression():
     best, early = np.nanmax(tl, axis=1), np.nanmean(tl[:, :3])
     # learning is all-or-nothing per run: some runs take off within the budget
     assert np.mean(best) > 5 * early and np.sum(best > 10 * early) >= 2, (early, best)
+
+
+def test_stalled_runs_redraw_their_elms():
+    # the preset re-draws both ELMs when the last stuck_history trials lie within
+    # stuck_diff steps: with a huge stuck_diff every fall after the first few re-draws
+    cfg = _cfg("im-elm-ac", max_failures=8, success_steps=10_000)
+    assert cfg.agent.reinit_when_stuck
+    cfg = replace(cfg, agent=replace(cfg.agent, stuck_diff=1_000_000))
+    runner = P.make_runner(cfg)
+    keys = jax.random.split(jax.random.PRNGKey(1), 2)
+    start = runner.init(keys)
+    end = P.run_batch(runner, keys)
+    assert not np.allclose(start.agent.actor.w1, end.agent.actor.w1)
+    assert not np.allclose(start.agent.critic.w1, end.agent.critic.w1)

@@ -95,7 +95,8 @@ def test_files_and_format(exported, sweep_dir):
     names = sorted(p.name for p in exported.iterdir())
     assert names == ["controller.h", "controller.json", "controller.npz"]
     doc = json.loads((exported / "controller.json").read_text())
-    assert doc["format"] == "imqelm-controller" and doc["format_version"] == 1
+    assert doc["format"] == "imqelm-controller" and doc["format_version"] == 2
+    assert doc["kind"] == "q_elm"
     assert [o["name"] for o in doc["obs"]] == ["theta", "theta_dot", "x", "x_dot"]
     assert [o["unit"] for o in doc["obs"]] == ["rad", "rad/s", "m", "m/s"]
     p = doc["provenance"]
@@ -362,6 +363,22 @@ def test_loader_rejects_other_versions(exported, tmp_path):
     p.write_text(json.dumps(doc))
     with pytest.raises(nc.FormatError, match="not an imqelm-controller"):
         nc.load(p)
+    doc["format"], doc["format_version"], doc["kind"] = "imqelm-controller", 2, "other"
+    p.write_text(json.dumps(doc))
+    with pytest.raises(nc.FormatError, match="field 'kind' is 'other'"):
+        nc.load(p)
+
+
+def test_loader_reads_version_1(exported, tmp_path):
+    """A version-1 file (before "kind") is a Q-reading one and loads as before."""
+    doc = json.loads((exported / "controller.json").read_text())
+    del doc["kind"]
+    doc["format_version"] = 1
+    (tmp_path / "controller.json").write_text(json.dumps(doc))
+    old, new = nc.load(tmp_path), nc.load(exported)
+    assert old.kind == "q_elm"
+    obs = _obs(16, 2)
+    assert [old.force(o) for o in obs] == [new.force(o) for o in obs]
 
 
 def test_actor_policy_numpy_c_jax(exported, sweep_dir, tmp_path):

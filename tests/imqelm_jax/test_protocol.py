@@ -63,7 +63,7 @@ def test_nan_state_is_a_counted_failure_not_propagated(small_cfg):
 
 def test_learning_regression():
     """Fixed seeds, small batch, short budget: trials must get much longer than at first."""
-    cfg = C.preset("paper")
+    cfg = C.preset("q-reading")
     cfg = replace(cfg, protocol=replace(cfg.protocol, max_failures=40, success_steps=2000,
                                         max_steps=200_000))
     s, _ = _run(cfg, list(range(16)))

@@ -66,7 +66,7 @@ SCRIPT = textwrap.dedent("""
 def sharded():
     # conftest's small_cfg (function-scoped, so rebuilt here for a module-scoped run), with
     # runs that end at different times, so that the sharded working batch shrinks
-    cfg = C.preset("paper")
+    cfg = C.preset("q-reading")
     cfg = replace(
         cfg,
         agent=replace(cfg.agent, replay_size=256, solve_every=64),

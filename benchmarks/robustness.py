@@ -1,0 +1,495 @@
+"""Robustness of the trained controllers (the paper's "good robust performance" claim):
+every controller whose training run succeeded, run frozen for the protocol's success length
+(15000 steps) from the protocol's initial states, under perturbed robot parameters, sensor
+noise and pushes, in one vmapped job per algorithm (``imqelm_jax.robustness``)::
+
+    python -m benchmarks.robustness --from results/default      # controllers of a sweep
+    python -m benchmarks.robustness --seeds 64 --algos im-elm-ac,elm-ac --out results/rob
+
+With ``--from DIR`` the trained states are restored from ``DIR/checkpoints/<algo>`` (the
+sweep's final batched state; ``DIR/results.json`` names the configs, seed and run count);
+without it the algorithms are trained first with ``benchmarks.sweep.run_algo`` (``--seeds``,
+``--algos``, ``--set``, ``--env-set``, ``--seed`` as in the sweep), their checkpoints and a
+``results.json`` kept in ``--out`` so that ``--from OUT`` re-evaluates without training.
+
+Writes ``OUT/robustness.json`` (every number, per condition and algorithm, and per
+controller), ``OUT/robustness.txt`` (the table) and ``OUT/figures/robustness.{png,svg}``.
+Conditions and their physical meaning: docs/robustness.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+#: sweep folder layout: the final state of an algorithm is checkpoint step FINISHED
+FINISHED = 10**9
+#: RunState fields added after format v1 checkpoints were written: an older checkpoint
+#: lacks them, and is restored without them
+_LATER_FIELDS = ("hyper",)
+
+
+class UsageError(Exception):
+    pass
+
+
+def parse_args(argv):
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.robustness", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--from", dest="source", metavar="DIR",
+                    help="a benchmarks.sweep output folder to take the trained controllers "
+                         "from (default: train them here)")
+    ap.add_argument("--algos", default=None,
+                    help="comma-separated algorithms (default: all in --from, else "
+                         "im-q-elm,q-elm,im-elm-ac,elm-ac)")
+    ap.add_argument("--seeds", default="64", help="training: runs per algorithm (>= 1)")
+    ap.add_argument("--seed", default="0", help="training: base PRNG seed")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="training: override a config field (as in benchmarks.sweep)")
+    ap.add_argument("--env-set", action="append", default=[], metavar="PARAM=VALUE",
+                    help="training: override a robot parameter (as in benchmarks.sweep)")
+    ap.add_argument("--trials", default="4",
+                    help="trials per controller and condition, from the protocol's "
+                         "initial-state distribution (1 to 10000)")
+    ap.add_argument("--max-controllers", default="0",
+                    help="evaluate at most this many successful runs per algorithm, the "
+                         "first ones (0: all)")
+    ap.add_argument("--steps", default=None,
+                    help="steps a trial must last (default: the protocol's success_steps)")
+    ap.add_argument("--param-levels", default="0.1,0.3",
+                    help="relative changes of m, L, R, friction, each applied as -x and +x, "
+                         "one factor at a time (each in (0, 0.9])")
+    ap.add_argument("--noise-levels", default="0.001,0.002,0.005,0.01,0.02,0.05",
+                    help="std of the noise on the observed theta, rad (each in (0, 1])")
+    ap.add_argument("--noise-rate-ratio", default="10",
+                    help="std on theta_dot (rad/s) = this x std on theta (rad), in [0, 1000]")
+    ap.add_argument("--push-levels", default="0.005,0.01,0.02,0.05,0.1,0.2,0.3",
+                    help="push sizes: horizontal impulse at the body's CoM, N s "
+                         "(each in (0, 100])")
+    ap.add_argument("--push-interval", default="500",
+                    help="one push at a random step of every window of this many steps "
+                         "(1 to 1000000; 500 = one push per 5 s)")
+    ap.add_argument("--eval-seed", default="1", help="PRNG seed of the test trials")
+    ap.add_argument("--batch", default="16", help="controllers per compiled call (1 to 4096)")
+    ap.add_argument("--out", default=None,
+                    help="output folder (default: DIR/robustness with --from, else "
+                         "results/robustness)")
+    ap.add_argument("--quiet", action="store_true", help="no progress bars")
+    ap.add_argument("--no-figures", action="store_true", help="skip the figure")
+    return ap.parse_args(argv)
+
+
+def _int(name, text, lo, hi):
+    try:
+        v = int(text)
+    except (TypeError, ValueError):
+        raise UsageError(f"{name} must be an integer in [{lo}, {hi}], got {text!r}") from None
+    if not lo <= v <= hi:
+        raise UsageError(f"{name} must be an integer in [{lo}, {hi}], got {v}")
+    return v
+
+
+def _float(name, text, lo, hi, lo_open=False):
+    rng = f"{'(' if lo_open else '['}{lo:g}, {hi:g}]"
+    try:
+        v = float(text)
+    except (TypeError, ValueError):
+        raise UsageError(f"{name} must be a number in {rng}, got {text!r}") from None
+    if not (math.isfinite(v) and (lo < v if lo_open else lo <= v) and v <= hi):
+        raise UsageError(f"{name} must be a number in {rng}, got {text!r}")
+    return v
+
+
+def _floats(name, text, lo, hi, lo_open=True):
+    items = [t.strip() for t in str(text).split(",") if t.strip()]
+    if not items:
+        raise UsageError(f"{name} must list at least one number in "
+                         f"{'(' if lo_open else '['}{lo:g}, {hi:g}]")
+    return tuple(_float(f"{name}", t, lo, hi, lo_open) for t in items)
+
+
+def check_args(args) -> dict:
+    """The evaluation options, validated (UsageError names the option and its range)."""
+    return {
+        "trials": _int("--trials", args.trials, 1, 10_000),
+        "max_controllers": _int("--max-controllers", args.max_controllers, 0, 1_000_000),
+        "steps": None if args.steps is None else _int("--steps", args.steps, 1, 10_000_000),
+        "param_levels": _floats("--param-levels", args.param_levels, 0.0, 0.9),
+        "noise_levels": _floats("--noise-levels", args.noise_levels, 0.0, 1.0),
+        "noise_rate_ratio": _float("--noise-rate-ratio", args.noise_rate_ratio, 0.0, 1000.0),
+        "push_levels": _floats("--push-levels", args.push_levels, 0.0, 100.0),
+        "push_interval": _int("--push-interval", args.push_interval, 1, 1_000_000),
+        "eval_seed": _int("--eval-seed", args.eval_seed, 0, 2**31 - 1),
+        "batch": _int("--batch", args.batch, 1, 4096),
+    }
+
+
+# ------------------------------------------------------------------ trained controllers
+
+
+class Trained:
+    """One algorithm's trained runs: config, batched agent states, training success."""
+
+    def __init__(self, name, cfg, agents, success, n_runs, seed):
+        self.name, self.cfg, self.agents = name, cfg, agents
+        self.success = np.asarray(success, bool)
+        self.n_runs, self.seed = n_runs, seed
+
+
+def _restore(ckpt_dir: Path, cfg, n_runs: int, seed: int):
+    """The final batched RunState of a sweep's algorithm, as a dict of its fields (or None
+    if the sweep did not finish it)."""
+    import jax
+    import jax.numpy as jnp
+
+    from imqelm_jax import checkpoint, protocol
+
+    if checkpoint.latest(ckpt_dir) != FINISHED:
+        return None
+    base = jax.random.PRNGKey(seed)
+    keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(n_runs))
+    # shapes only: restoring needs the structure, not the values
+    template = jax.eval_shape(jax.vmap(lambda k: protocol.init_run(k, cfg)), keys)._asdict()
+    try:
+        state, _, _ = checkpoint.restore(ckpt_dir, template)
+    except checkpoint.CheckpointError:
+        older = {k: v for k, v in template.items() if k not in _LATER_FIELDS}
+        state, _, _ = checkpoint.restore(ckpt_dir, older)
+    return state
+
+
+def load_sweep(source: Path, algos, log) -> dict[str, Trained]:
+    """The trained controllers of a benchmarks.sweep output folder."""
+    from imqelm_jax import checkpoint
+    from imqelm_jax import config as C
+
+    path = source / "results.json"
+    try:
+        doc = json.loads(path.read_text())
+        configs, n_runs, seed = doc["configs"], int(doc["n_runs"]), int(doc["seed"])
+    except FileNotFoundError:
+        raise UsageError(f"--from: {path} is missing (a benchmarks.sweep output folder has "
+                         "results.json)") from None
+    except (ValueError, KeyError, TypeError):
+        raise UsageError(f"--from: {path} is not a benchmarks.sweep results file") from None
+    names = list(configs) if algos is None else algos
+    missing = [a for a in names if a not in configs]
+    if missing:
+        raise UsageError(f"--algos: {', '.join(missing)} not in {path} (it has "
+                         f"{', '.join(configs)})")
+    out = {}
+    for name in names:
+        cfg = C.from_dict(configs[name])
+        log(f"{name}: restoring {n_runs} trained runs from {source / 'checkpoints' / name}")
+        try:
+            state = _restore(source / "checkpoints" / name, cfg, n_runs, seed)
+        except checkpoint.CheckpointError as e:
+            raise UsageError(f"--from: {e}") from None
+        if state is None:
+            raise UsageError(f"--from: {source / 'checkpoints' / name} holds no finished "
+                             "run of the sweep (resume the sweep first)")
+        out[name] = Trained(name, cfg, state["agent"], state["success"], n_runs, seed)
+    return out
+
+
+def train(args, out: Path, log, progress: bool) -> dict[str, Trained]:
+    """Trains the algorithms with the sweep's own code; keeps a sweep-style folder in
+    ``out`` (checkpoints and results.json), so ``--from out`` re-evaluates them."""
+    from benchmarks import sweep
+    from imqelm_jax import config as C
+
+    argv = ["--seeds", args.seeds, "--seed", args.seed,
+            "--algos", args.algos or "im-q-elm,q-elm,im-elm-ac,elm-ac"]
+    for s in args.set:
+        argv += ["--set", s]
+    for s in args.env_set:
+        argv += ["--env-set", s]
+    sweep_args = sweep.parse_args(argv)
+    try:
+        n_runs, cfgs = sweep.build_configs(sweep_args)
+    except sweep.UsageError as e:
+        raise UsageError(str(e)) from None
+    if sweep_args.run_ppo:
+        raise UsageError(f"--algos: {sweep.PPO} is not a protocol algorithm; choose from "
+                         f"{', '.join(C.algo_names())}")
+    _check_env(cfgs)
+    seed = int(args.seed)
+    doc = {"env": "twip", "n_runs": n_runs, "seed": seed, "source": "benchmarks.robustness",
+           "configs": {a: C.to_dict(c) for a, c in cfgs.items()}, "algorithms": {}}
+    out.mkdir(parents=True, exist_ok=True)
+    trained = {}
+    from imqelm_jax.checkpoint import CheckpointError
+
+    for name, cfg in cfgs.items():
+        log(f"{name}: training {n_runs} runs (checkpoints in {out / 'checkpoints' / name})")
+        try:
+            summary, _, state = sweep.run_algo(cfg, n_runs, seed, progress=progress,
+                                               ckpt_dir=out / "checkpoints" / name)
+        except CheckpointError as e:
+            raise UsageError(f"--out: {e}; use another --out") from None
+        doc["algorithms"][name] = summary
+        sweep.write_json(out / "results.json", doc)
+        trained[name] = Trained(name, cfg, state.agent, state.success, n_runs, seed)
+    return trained
+
+
+def _check_env(cfgs):
+    for name, cfg in cfgs.items():
+        if cfg.env != "twip":
+            raise UsageError(f"--env: the robustness tests need the robot (twip); {name} was "
+                             f"trained on {cfg.env}")
+
+
+# ------------------------------------------------------------------ evaluation
+
+
+def evaluate_algo(t: Trained, cases, opts: dict, spec, progress: bool):
+    """Every evaluated controller of ``t`` under every case; returns (run indices,
+    Outcome of NumPy arrays shaped (controllers, cases, trials))."""
+    import jax
+    import jax.numpy as jnp
+
+    from imqelm_jax import protocol
+    from imqelm_jax import robustness as rb
+
+    idx = np.flatnonzero(t.success)
+    if opts["max_controllers"]:
+        idx = idx[: opts["max_controllers"]]
+    if idx.size == 0:
+        empty = np.zeros((0, len(cases), opts["trials"]))
+        return idx, rb.Outcome(empty.astype(np.int32), empty.astype(bool), empty.astype(bool))
+    _, params = protocol.env_params(t.cfg)
+    fn = rb.make_evaluator(rb.policy(t.name, t.cfg.agent), spec)
+    conds = rb.stack([c.condition for c in cases])
+    keys = rb.trial_keys(opts["eval_seed"], opts["trials"])
+    b = min(opts["batch"], idx.size)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=int(idx.size), desc=f"{t.name:>10s}", unit="ctrl", file=sys.stderr,
+                   dynamic_ncols=True)
+    parts = []
+    for lo in range(0, idx.size, b):
+        chunk = idx[lo: lo + b]
+        # pad the last batch (with its first controller) so that one compile serves all
+        padded = np.concatenate([chunk, np.full(b - chunk.size, chunk[0])])
+        ctrl = jax.tree.map(lambda x, p=padded: jnp.asarray(x)[p], t.agents)
+        res = jax.device_get(fn(ctrl, conds, keys, params))
+        parts.append(jax.tree.map(lambda x, n=chunk.size: np.asarray(x)[:n], res))
+        if bar is not None:
+            bar.update(chunk.size)
+    if bar is not None:
+        bar.close()
+    return idx, rb.Outcome(*(np.concatenate([getattr(p, f) for p in parts])
+                             for f in rb.Outcome._fields))
+
+
+# ------------------------------------------------------------------ table and figure
+
+
+def format_table(doc: dict) -> str:
+    algos = list(doc["algorithms"])
+    head = (f"Robustness on {doc['env']}: fraction of trials that balance {doc['spec']['steps']}"
+            f" steps, 95 % Wilson CI; {doc['trials']} trials per controller and condition; "
+            "controllers = successful training runs: "
+            + ", ".join(f"{a} {r['n_evaluated']} of {r['n_runs']}"
+                        for a, r in doc["algorithms"].items()))
+    cols = ["condition"] + algos
+    rows = []
+    for k, c in enumerate(doc["conditions"]):
+        cells = [c["label"]]
+        for a in algos:
+            r = doc["algorithms"][a]["rows"][k]
+            if not r["n_trials"]:
+                cells.append("-")
+                continue
+            lo, hi = r["ci95_wilson"]
+            cell = f"{100 * r['fraction']:.1f} % [{100 * lo:.0f}, {100 * hi:.0f}]"
+            if r["n_nonfinite"]:
+                cell += f" NaN {r['n_nonfinite']}"
+            cells.append(cell)
+        rows.append(cells)
+    widths = [max(len(col), *(len(r[i]) for r in rows)) for i, col in enumerate(cols)]
+    line = lambda cells: "  ".join(x.ljust(w) for x, w in zip(cells, widths, strict=True))  # noqa: E731
+    return "\n".join([head, line(cols), line(["-" * w for w in widths])]
+                     + [line(r) for r in rows])
+
+
+def make_figure(doc: dict, out: Path) -> list[str]:
+    """Fraction balancing against perturbation size: one panel per sweep, one line per
+    algorithm with its Wilson 95 % band, the nominal point at size 0 of every panel."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from imqelm_jax.figures import _color, _save
+
+    panels = [("m", "body mass m: change [%]"), ("L", "axle to CoM L: change [%]"),
+              ("R", "wheel radius R: change [%]"), ("friction", "friction f_m, f_w: change [%]"),
+              ("noise", "sensor noise: std of theta [rad]"),
+              ("push", "push: impulse at the CoM [N s]")]
+    conds = doc["conditions"]
+    nominal = [k for k, c in enumerate(conds) if c["group"] == "nominal"]
+    written: list[str] = []
+    fig_dir = out / "figures"
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    with plt.rc_context({"svg.fonttype": "none"}):
+        fig, axes = plt.subplots(2, 3, figsize=(11, 6.5), sharey=True)
+        for ax, (group, xlabel) in zip(axes.ravel(), panels, strict=True):
+            ks = nominal + [k for k, c in enumerate(conds) if c["group"] == group]
+            scale = 100.0 if group in ("m", "L", "R", "friction") else 1.0
+            xs = np.array([conds[k]["size"] * scale for k in ks])
+            order = np.argsort(xs, kind="stable")
+            for j, (a, r) in enumerate(doc["algorithms"].items()):
+                if not r["n_evaluated"]:
+                    continue
+                y = np.array([r["rows"][k]["fraction"] for k in ks])[order]
+                lo = np.array([r["rows"][k]["ci95_wilson"][0] for k in ks])[order]
+                hi = np.array([r["rows"][k]["ci95_wilson"][1] for k in ks])[order]
+                c = _color(a, j)
+                ax.fill_between(xs[order], lo, hi, color=c, alpha=0.15, lw=0)
+                ax.plot(xs[order], y, marker="o", ms=3, color=c, lw=1.2,
+                        label=f"{a} ({r['n_evaluated']} controllers)")
+            ax.set_xlabel(xlabel, fontsize=9)
+            if group in ("noise", "push") and len(ks) > 2:
+                # levels over decades; linear near 0 so that the nominal point shows
+                ax.set_xscale("symlog", linthresh=float(np.sort(xs)[1]))
+            ax.set_ylim(-0.02, 1.02)
+            ax.grid(alpha=0.3)
+            if group == "noise":
+                ax.set_title(f"std of theta_dot = {doc['noise_rate_ratio']:g} x std of theta "
+                             "[rad/s]", fontsize=8)
+            if group == "push":
+                ax.set_title(f"one push per {doc['spec']['push_interval']} steps, random time "
+                             "and sign", fontsize=8)
+        for ax in axes[:, 0]:
+            ax.set_ylabel("fraction of trials balancing [-]")
+        axes[0, 0].legend(fontsize=7, loc="lower left")
+        seeds = ", ".join(f"{r['n_evaluated']} of {r['n_runs']} seeds of {a}"
+                          for a, r in doc["algorithms"].items())
+        fig.suptitle(f"Robustness of the trained controllers on {doc['env']}: fraction of "
+                     f"trials lasting {doc['spec']['steps']} steps (bands: 95 % Wilson)\n"
+                     f"controllers = successful training runs: {seeds}; {doc['trials']} "
+                     "trials per controller and condition", fontsize=9)
+        fig.tight_layout()
+        _save(fig, fig_dir, "robustness", written)
+        plt.close(fig)
+    return written
+
+
+# ------------------------------------------------------------------ main
+
+
+def main(argv=None) -> int:
+    from imqelm_jax import config as C
+
+    args = parse_args(argv)
+    try:
+        opts = check_args(args)
+        if args.source is not None and not Path(args.source).is_dir():
+            raise UsageError(f"--from: {args.source} is not a folder")
+        algos = (None if args.algos is None
+                 else [a.strip() for a in args.algos.split(",") if a.strip()])
+        if algos is not None:
+            if not algos:
+                raise UsageError("--algos must name at least one algorithm")
+            for a in algos:
+                if a not in C.algo_names():
+                    raise UsageError(f"--algos: {a!r} is not one of "
+                                     f"{', '.join(C.algo_names())}")
+        if args.source is None:
+            _int("--seeds", args.seeds, 1, 1_000_000)
+            _int("--seed", args.seed, 0, 2**31 - 1)
+    except UsageError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+    import jax
+
+    from imqelm_jax import robustness as rb
+
+    quiet = args.quiet
+    log = (lambda msg: None) if quiet else (lambda msg: print(msg, file=sys.stderr))
+    t0 = time.perf_counter()
+    source = None if args.source is None else Path(args.source).absolute()
+    out = Path(args.out if args.out else (source / "robustness" if source else
+                                          "results/robustness")).absolute()
+    try:
+        if source is not None:
+            trained = load_sweep(source, algos, log)
+            _check_env({n: t.cfg for n, t in trained.items()})
+        else:
+            trained = train(args, out, log, progress=not quiet)
+    except (UsageError, C.ConfigError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+    first = next(iter(trained.values()))
+    steps = opts["steps"] or first.cfg.protocol.success_steps
+    spec = rb.Spec(steps=steps, push_interval=opts["push_interval"])
+    cases = rb.cases(opts["param_levels"], opts["noise_levels"], opts["noise_rate_ratio"],
+                     opts["push_levels"])
+    doc = {
+        "env": "twip",
+        "source": str(source) if source else f"trained here ({out})",
+        "argv": list(sys.argv[1:] if argv is None else argv),
+        "jax_version": jax.__version__,
+        "spec": spec._asdict(),
+        "trials": opts["trials"],
+        "eval_seed": opts["eval_seed"],
+        "noise_rate_ratio": opts["noise_rate_ratio"],
+        "conditions": [{"label": c.label, "group": c.group, "size": c.size,
+                        **{f: float(v) for f, v in c.condition._asdict().items()}}
+                       for c in cases],
+        "algorithms": {},
+    }
+    for name, t in trained.items():
+        n_ok = int(t.success.sum())
+        log(f"{name}: {n_ok} of {t.n_runs} training runs succeeded"
+            + (f"; evaluating {min(n_ok, opts['max_controllers'] or n_ok)} under "
+               f"{len(cases)} conditions x {opts['trials']} trials" if n_ok else
+               "; nothing to evaluate"))
+        t1 = time.perf_counter()
+        idx, res = evaluate_algo(t, cases, opts, spec, progress=not quiet)
+        doc["algorithms"][name] = {
+            "n_runs": t.n_runs,
+            "training_seed": t.seed,
+            "n_trained_successes": n_ok,
+            "n_evaluated": int(idx.size),
+            "run_indices": idx.tolist(),
+            "eval_s": time.perf_counter() - t1,
+            "rows": rb.summarize(res),
+            # per evaluated controller and condition: trials that balanced / ended on NaN
+            "per_controller_balanced": np.asarray(res.success).sum(-1).tolist(),
+            "per_controller_nonfinite": np.asarray(res.nonfinite).sum(-1).tolist(),
+        }
+    doc["wall_s"] = time.perf_counter() - t0
+    from benchmarks.sweep import write_json
+
+    out.mkdir(parents=True, exist_ok=True)
+    table = format_table(doc)
+    print(table)
+    for name, r in doc["algorithms"].items():
+        bad = sum(row["n_nonfinite"] for row in r["rows"])
+        if bad:
+            print(f"warning: {name}: {bad} trials ended on a NaN/inf state (counted as "
+                  "failures)", file=sys.stderr)
+    (out / "robustness.txt").write_text(table + "\n")
+    if not args.no_figures and any(r["n_evaluated"] for r in doc["algorithms"].values()):
+        doc["figures"] = make_figure(doc, out)
+        print(f"wrote {len(doc['figures'])} figure files to {out / 'figures'}")
+    write_json(out / "robustness.json", doc)
+    print(f"wrote {out / 'robustness.json'} ({doc['wall_s']:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

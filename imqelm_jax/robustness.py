@@ -1,0 +1,263 @@
+"""Robustness of trained controllers: the paper's "good robust performance" claim, measured.
+
+The paper (§4.2, §5) says the trained IM-Q-ELM controller shows good robust performance but
+gives no test. Here a trained controller (any registry algorithm's pure greedy policy,
+``module.act_greedy(agent_state, obs, agent_cfg)``, frozen: no learning during the test) is
+run from the protocol's initial-state distribution for ``success_steps`` (15000) steps on
+the robot (``envs.twip``) under one :class:`Condition`:
+
+* a perturbed robot: body mass ``m``, axle-to-CoM distance ``L``, wheel radius ``R`` and
+  the viscous frictions ``f_m, f_w`` as factors of nominal, inertias rescaled consistently
+  (``envs.twip.scaled_params``: ``J_theta ~ m L^2``, ``J_phi, J_roll ~ m``, ``J_w ~ R^2``);
+* sensor noise: Gaussian, std ``noise_theta`` (rad) and ``noise_theta_dot`` (rad/s), added
+  to the observation the controller sees, never to the physics, drawn afresh every step;
+* pushes: one horizontal impulse of ``push`` N s at the body's centre of mass per window of
+  ``Spec.push_interval`` steps, at a uniformly random step of the window, in a random
+  direction (``envs.twip.push``: the velocities jump, the positions do not).
+
+A trial *balances* when it lasts all ``Spec.steps`` steps without a fall (|theta| past the
+threshold, or |x| off the floor area, as in training). A non-finite physical state, a
+non-finite observation or a non-finite force level ends the trial as a failure and sets
+``Outcome.nonfinite``, so a NaN is counted, reported, and never propagates.
+
+Everything here is pure and unbatched except :func:`evaluate_batch`, the one place that
+vmaps: controllers x conditions x trials. Trial j uses ``keys[j]`` for every controller and
+condition (initial state, noise, push times and signs), so conditions and algorithms are
+compared on common random numbers.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from typing import Any, NamedTuple
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs import twip
+from imqelm_jax import algorithms, protocol, stats
+
+_F32 = jnp.float32
+
+
+class Condition(NamedTuple):
+    """One test condition as numbers (a pytree: :func:`stack` a list and vmap over it).
+    The defaults are the nominal robot with exact sensors and no pushes."""
+
+    m: Any = 1.0  # body-mass factor
+    L: Any = 1.0  # axle-to-CoM distance factor
+    R: Any = 1.0  # wheel-radius factor
+    friction: Any = 1.0  # factor on both viscous frictions f_m and f_w
+    noise_theta: Any = 0.0  # std of the noise on the observed theta, rad
+    noise_theta_dot: Any = 0.0  # std of the noise on the observed theta_dot, rad/s
+    push: Any = 0.0  # size of each push: horizontal impulse at the body's CoM, N s
+
+
+class Spec(NamedTuple):
+    """The static shape of a test (hashable: changing it recompiles)."""
+
+    steps: int = 15000  # a trial balances when it lasts this many steps (protocol success)
+    push_interval: int = 500  # one push per window of this many steps (500 = 5 s)
+    block: int = 500  # steps per inner scan; the sensor noise is drawn once per block
+
+
+#: the protocol's success length, one push per 5 s
+DEFAULT_SPEC = Spec()
+
+
+class Outcome(NamedTuple):
+    steps: chex.Array  # int32 steps survived, the failing step included
+    success: chex.Array  # bool: all Spec.steps steps without a fall
+    nonfinite: chex.Array  # bool: the trial ended on a NaN / inf (a failure)
+
+
+class Case(NamedTuple):
+    """A condition with the name of the sweep it belongs to and its size on that sweep's
+    axis (relative change for the robot's parameters, sigma_theta in rad for the noise,
+    N s for the pushes), for tables and figures."""
+
+    group: str
+    size: float
+    condition: Condition
+
+    @property
+    def label(self) -> str:
+        if self.group == "nominal":
+            return "nominal"
+        if self.group in PARAM_GROUPS:
+            return f"{self.group} {100 * self.size:+.0f} %"
+        if self.group == "noise":
+            c = self.condition
+            return (f"noise {float(c.noise_theta):g} rad, {float(c.noise_theta_dot):g} rad/s")
+        return f"push {self.size:g} N s"
+
+
+#: robot-parameter sweeps: group name -> Condition field
+PARAM_GROUPS = {"m": "m", "L": "L", "R": "R", "friction": "friction"}
+GROUPS = ("nominal", *PARAM_GROUPS, "noise", "push")
+
+
+def cases(param_levels: Sequence[float] = (0.1, 0.3),
+          noise_levels: Sequence[float] = (0.005, 0.01, 0.02, 0.05),
+          noise_rate_ratio: float = 10.0,
+          push_levels: Sequence[float] = (0.05, 0.1, 0.2, 0.3, 0.5)) -> list[Case]:
+    """The test conditions, one factor at a time: nominal; each robot parameter at
+    ``1 -+ level`` for every ``param_levels``; sensor noise with ``sigma_theta`` in
+    ``noise_levels`` (rad) and ``sigma_theta_dot = noise_rate_ratio * sigma_theta`` (rad/s);
+    pushes of every size in ``push_levels`` (N s)."""
+    out = [Case("nominal", 0.0, Condition())]
+    for group, field in PARAM_GROUPS.items():
+        for lv in sorted({-float(v) for v in param_levels} | {float(v) for v in param_levels}):
+            out.append(Case(group, lv, Condition(**{field: 1.0 + lv})))
+    for s in noise_levels:
+        out.append(Case("noise", float(s), Condition(noise_theta=float(s),
+                                                     noise_theta_dot=noise_rate_ratio * s)))
+    for s in push_levels:
+        out.append(Case("push", float(s), Condition(push=float(s))))
+    return out
+
+
+def stack(conditions: Sequence[Condition]) -> Condition:
+    """A list of conditions as one Condition of float32 arrays (leading axis: condition)."""
+    return Condition(*(jnp.asarray([float(getattr(c, f)) for c in conditions], _F32)
+                       for f in Condition._fields))
+
+
+def robot(params: twip.TWIPParams, cond: Condition) -> twip.TWIPParams:
+    """The perturbed robot of ``cond`` (factors 1: ``params`` unchanged in value)."""
+    return twip.scaled_params(params, m=cond.m, L=cond.L, R=cond.R, friction=cond.friction)
+
+
+def policy(algo: str, agent_cfg) -> Callable[[Any, chex.Array], chex.Array]:
+    """The registry algorithm's trained controller ``(agent_state, obs) -> force level``:
+    its pure greedy policy ``act_greedy``, with ``agent_cfg`` fixed."""
+    module = algorithms.get(algo).module
+
+    def act(agent_state, obs):
+        return module.act_greedy(agent_state, obs, agent_cfg)
+
+    return act
+
+
+class _Carry(NamedTuple):
+    state: twip.TWIPState
+    done: chex.Array
+    nonfinite: chex.Array
+    t: chex.Array
+    block: chex.Array
+
+
+def evaluate(act: Callable, controller, cond: Condition, key: chex.PRNGKey,
+             params: twip.TWIPParams, spec: Spec = DEFAULT_SPEC) -> Outcome:
+    """One trial of one controller under one condition (pure, unbatched, jit-able).
+
+    ``act(controller, obs) -> level`` is the controller (:func:`policy`); the level drives
+    the robot through ``protocol.level_to_force`` as in training. ``params`` is the nominal
+    robot; the initial state is ``twip.reset`` (the protocol's distribution) of the
+    perturbed robot. Pushes come before the controller's sample: at step t the controller
+    sees the pushed state, plus its sensor noise."""
+    p = robot(params, cond)
+    k_reset, k_noise, k_push = (jax.random.fold_in(key, i) for i in range(3))
+    _, s0 = twip.reset(k_reset, p)
+    n_windows = -(-spec.steps // spec.push_interval)
+    kp1, kp2 = jax.random.split(k_push)
+    offsets = jax.random.randint(kp1, (n_windows,), 0, spec.push_interval)
+    signs = jnp.where(jax.random.bernoulli(kp2, 0.5, (n_windows,)), 1.0, -1.0).astype(_F32)
+    sigma = jnp.stack([jnp.asarray(cond.noise_theta, _F32),
+                       jnp.asarray(cond.noise_theta_dot, _F32)])
+
+    def one(c: _Carry, z):
+        active = ~c.done & (c.t < spec.steps)
+        w = jnp.minimum(c.t // spec.push_interval, n_windows - 1)
+        hit = (c.t % spec.push_interval) == offsets[w]
+        # where, not a product: an infinite push size must not turn "no push" into NaN
+        s = twip.push(c.state, jnp.where(hit, signs[w] * cond.push, 0.0), p)
+        obs = twip.observe(s) + jnp.concatenate([sigma * z, jnp.zeros((2,), _F32)])
+        level = act(controller, obs)
+        _, s2, _, fell, info = twip.step(None, s, protocol.level_to_force(level, p), p)
+        bad = info["nonfinite"] | ~jnp.all(jnp.isfinite(obs)) | ~jnp.isfinite(level)
+        keep = lambda new, old: jnp.where(active, new, old)  # noqa: E731
+        return _Carry(
+            state=jax.tree.map(keep, s2, c.state),
+            done=c.done | (active & (fell | bad)),
+            nonfinite=c.nonfinite | (active & bad),
+            t=c.t + active.astype(jnp.int32),
+            block=c.block,
+        ), None
+
+    def block(c: _Carry) -> _Carry:
+        # noise drawn as one block per spec.block steps: a counter-based draw per block,
+        # not a key split per step (which caps a vmapped loop's speed; REFERENCES.md)
+        z = jax.random.normal(jax.random.fold_in(k_noise, c.block), (spec.block, 2), _F32)
+        c, _ = jax.lax.scan(one, c, z)
+        return c._replace(block=c.block + 1)
+
+    # a while loop, so a batch stops as soon as every trial in it has ended
+    c = jax.lax.while_loop(
+        lambda c: ~c.done & (c.t < spec.steps), block,
+        _Carry(s0, jnp.zeros((), bool), jnp.zeros((), bool), jnp.zeros((), jnp.int32),
+               jnp.zeros((), jnp.int32)))
+    return Outcome(steps=c.t, success=~c.done & (c.t >= spec.steps), nonfinite=c.nonfinite)
+
+
+def evaluate_batch(act: Callable, controllers, conditions: Condition, keys: chex.PRNGKey,
+                   params: twip.TWIPParams, spec: Spec = DEFAULT_SPEC) -> Outcome:
+    """:func:`evaluate` over controllers (leading axis of every leaf of ``controllers``) x
+    conditions (:func:`stack`) x trials (``keys``, shared by every controller and
+    condition). Returns an Outcome of arrays shaped ``(controllers, conditions, trials)``.
+    Jit it with ``act`` and ``spec`` fixed (:func:`make_evaluator`)."""
+
+    def one(ctrl, cond, key):
+        return evaluate(act, ctrl, cond, key, params, spec)
+
+    f = jax.vmap(one, in_axes=(None, None, 0))
+    f = jax.vmap(f, in_axes=(None, 0, None))
+    f = jax.vmap(f, in_axes=(0, None, None))
+    return f(controllers, conditions, keys)
+
+
+def make_evaluator(act: Callable, spec: Spec = DEFAULT_SPEC):
+    """``jit(evaluate_batch)`` for one controller kind: ``fn(controllers, conditions, keys,
+    params) -> Outcome`` (compiled once per batch shape)."""
+    return jax.jit(lambda ctrl, conds, keys, params:
+                   evaluate_batch(act, ctrl, conds, keys, params, spec))
+
+
+def trial_keys(seed: int, n: int) -> chex.PRNGKey:
+    """Trial j's key ``fold_in(PRNGKey(seed), j)``."""
+    base = jax.random.PRNGKey(seed)
+    return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(n))
+
+
+def summarize(out: Outcome) -> list[dict]:
+    """Per condition (axis 1 of an Outcome shaped (controllers, conditions, trials)), host
+    side: the fraction of all trials that balance with its 95 % Wilson interval (trials
+    treated as independent), a cluster-bootstrap interval over controllers (the trials of
+    one controller are correlated, so this one is the more honest when trials > 1), the
+    fraction of controllers that balanced every trial, and the count of trials that ended
+    on a NaN."""
+    success = np.asarray(out.success, bool)
+    nonfinite = np.asarray(out.nonfinite, bool)
+    steps = np.asarray(out.steps)
+    rows = []
+    for k in range(success.shape[1]):
+        s = success[:, k, :]
+        n, hits = int(s.size), int(s.sum())
+        per_ctrl = s.mean(axis=1)
+        boot = (stats.bootstrap_interval(per_ctrl, np.mean) if per_ctrl.size
+                else (math.nan, math.nan))
+        rows.append({
+            "n_controllers": int(s.shape[0]),
+            "n_trials": n,
+            "n_balanced": hits,
+            "fraction": hits / n if n else math.nan,
+            "ci95_wilson": list(stats.wilson_interval(hits, n)),
+            "ci95_cluster_bootstrap": list(boot),
+            "controllers_all_balanced": float(np.mean(s.all(axis=1))) if s.size else math.nan,
+            "n_nonfinite": int(nonfinite[:, k, :].sum()),
+            "steps_median": float(np.median(steps[:, k, :])) if n else math.nan,
+        })
+    return rows

@@ -1,0 +1,108 @@
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from benchmarks import robustness
+
+# training small enough for a test: 3 runs of the ELM actor-critic to a 100-step success
+# (all 3 succeed at these seeds, so the evaluation path runs)
+TRAIN = ["--seeds", "3", "--algos", "elm-ac", "--set", "protocol.success_steps=100",
+         "--set", "protocol.max_failures=60", "--set", "protocol.chunk_steps=256"]
+EVAL = ["--trials", "2", "--param-levels", "0.3", "--noise-levels", "0.01",
+        "--push-levels", "0.05,0.5", "--push-interval", "50", "--quiet"]
+
+
+def test_end_to_end_train_then_evaluate_then_reevaluate_from_the_folder(tmp_path, capsys):
+    out = tmp_path / "rob"
+    assert robustness.main(TRAIN + EVAL + ["--out", str(out)]) == 0
+    doc = json.loads((out / "robustness.json").read_text())
+    r = doc["algorithms"]["elm-ac"]
+    assert r["n_runs"] == 3 and r["n_evaluated"] == r["n_trained_successes"] > 0
+    assert doc["spec"]["steps"] == 100  # the protocol's success length
+    labels = [c["label"] for c in doc["conditions"]]
+    assert labels[0] == "nominal" and len(labels) == 1 + 4 * 2 + 1 + 2
+    assert len(r["rows"]) == len(labels)
+    for row in r["rows"]:
+        assert row["n_trials"] == 2 * r["n_evaluated"] and 0 <= row["fraction"] <= 1
+    assert len(r["per_controller_balanced"]) == r["n_evaluated"]
+    table = (out / "robustness.txt").read_text()
+    assert "nominal" in table and "push 0.5 N s" in table and "Wilson" in table
+    assert "elm-ac" in capsys.readouterr().out
+    assert (out / "figures" / "robustness.png").is_file()
+    assert (out / "figures" / "robustness.svg").is_file()
+    # the training was kept as a sweep-style folder: --from re-evaluates, same numbers
+    again = tmp_path / "again"
+    assert robustness.main(["--from", str(out)] + EVAL + ["--out", str(again)]) == 0
+    doc2 = json.loads((again / "robustness.json").read_text())
+    r2 = doc2["algorithms"]["elm-ac"]
+    assert r2["run_indices"] == r["run_indices"]
+    assert r2["per_controller_balanced"] == r["per_controller_balanced"]
+
+
+@pytest.mark.parametrize("args,message", [
+    (["--trials", "0"], "--trials must be an integer in [1, 10000]"),
+    (["--trials", "x"], "--trials must be an integer"),
+    (["--param-levels", "0.1,1.5"], "--param-levels must be a number in (0, 0.9]"),
+    (["--noise-levels", ""], "--noise-levels must list at least one number"),
+    (["--push-levels", "-1"], "--push-levels must be a number in (0, 100]"),
+    (["--push-interval", "0"], "--push-interval must be an integer in [1, 1000000]"),
+    (["--noise-rate-ratio", "nan"], "--noise-rate-ratio must be a number in [0, 1000]"),
+    (["--seeds", "0"], "--seeds must be an integer"),
+    (["--algos", "dqn"], "--algos: 'dqn' is not one of"),
+    (["--set", "protocol.randomise_params=2"], "protocol.randomise_params must be in"),
+    (["--from", "/nonexistent/folder"], "--from: /nonexistent/folder is not a folder"),
+])
+def test_bad_input_exits_2_with_one_line(args, message, tmp_path, capsys):
+    assert robustness.main(args + ["--out", str(tmp_path), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1, err
+
+
+def test_from_a_folder_that_is_not_a_sweep_exits_2(tmp_path, capsys):
+    assert robustness.main(["--from", str(tmp_path), "--quiet"]) == 2
+    assert "results.json is missing" in capsys.readouterr().err
+    (tmp_path / "results.json").write_text(json.dumps({"configs": {}}))
+    assert robustness.main(["--from", str(tmp_path), "--quiet"]) == 2
+    assert "not a benchmarks.sweep results file" in capsys.readouterr().err
+
+
+def test_bad_input_from_the_command_line_has_no_traceback(tmp_path):
+    p = subprocess.run([sys.executable, "-m", "benchmarks.robustness", "--trials", "-3",
+                        "--out", str(tmp_path)], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2 and "Traceback" not in p.stderr
+    assert "--trials must be an integer" in p.stderr
+
+
+def test_table_marks_nan_trials():
+    doc = {"env": "twip", "spec": {"steps": 100}, "trials": 1,
+           "conditions": [{"label": "nominal"}, {"label": "R -30 %"}],
+           "algorithms": {"x": {"n_evaluated": 2, "n_runs": 4, "rows": [
+               {"n_trials": 2, "fraction": 1.0, "ci95_wilson": [0.3, 1.0], "n_nonfinite": 0},
+               {"n_trials": 2, "fraction": 0.0, "ci95_wilson": [0.0, 0.7],
+                "n_nonfinite": 2}]}}}
+    t = robustness.format_table(doc)
+    assert "NaN 2" in t and "100.0 % [30, 100]" in t and "x 2 of 4" in t
+
+
+def test_loads_a_sweep_checkpoint_written_before_the_hyper_field(tmp_path):
+    # sweeps saved before RunState gained `hyper` (grid values) must still load
+    import jax
+    import jax.numpy as jnp
+
+    from imqelm_jax import checkpoint, protocol
+    from imqelm_jax import config as C
+
+    cfg = C.for_algo(C.preset("paper"), "elm-ac")
+    keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(3), i))(jnp.arange(2))
+    state = jax.vmap(lambda k: protocol.init_run(k, cfg))(keys)
+    old = {k: v for k, v in state._asdict().items() if k != "hyper"}
+    old["success"] = jnp.asarray([False, True])
+    checkpoint.save(tmp_path / "checkpoints" / "elm-ac", old, robustness.FINISHED, {})
+    (tmp_path / "results.json").write_text(json.dumps(
+        {"n_runs": 2, "seed": 3, "configs": {"elm-ac": C.to_dict(cfg)}}))
+    got = robustness.load_sweep(tmp_path, None, lambda m: None)["elm-ac"]
+    assert got.success.tolist() == [False, True]
+    np.testing.assert_array_equal(got.agents.actor.w1, state.agent.actor.w1)
