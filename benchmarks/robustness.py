@@ -30,9 +30,6 @@ import numpy as np
 
 #: sweep folder layout: the final state of an algorithm is checkpoint step FINISHED
 FINISHED = 10**9
-#: RunState fields added after format v1 checkpoints were written: an older checkpoint
-#: lacks them, and is restored without them
-_LATER_FIELDS = ("hyper",)
 
 
 class UsageError(Exception):
@@ -156,11 +153,7 @@ def _restore(ckpt_dir: Path, cfg, n_runs: int, seed: int):
     keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(n_runs))
     # shapes only: restoring needs the structure, not the values
     template = jax.eval_shape(jax.vmap(lambda k: protocol.init_run(k, cfg)), keys)._asdict()
-    try:
-        state, _, _ = checkpoint.restore(ckpt_dir, template)
-    except checkpoint.CheckpointError:
-        older = {k: v for k, v in template.items() if k not in _LATER_FIELDS}
-        state, _, _ = checkpoint.restore(ckpt_dir, older)
+    state, _, _ = checkpoint.restore(ckpt_dir, template)
     return state
 
 

@@ -16,7 +16,8 @@ import jax
 import numpy as np
 
 FORMAT = "imqelm-sweep-checkpoint"
-VERSION = 1
+#: 2: RunState gained ``hyper`` (traced grid values); v1 checkpoints do not restore
+VERSION = 2
 
 
 class CheckpointError(RuntimeError):
@@ -105,7 +106,8 @@ def restore(directory: Path, template) -> tuple[Any, int, dict]:
     try:
         meta = mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
         if meta.get("format") != FORMAT or meta.get("version") != VERSION:
-            raise CheckpointError(f"{directory}: not a {FORMAT} v{VERSION} checkpoint")
+            raise CheckpointError(f"{directory}: not a {FORMAT} v{VERSION} checkpoint (found "
+                                  f"{meta.get('format')} v{meta.get('version')})")
         abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, template)
         out = mngr.restore(step, args=ocp.args.Composite(
             state=ocp.args.StandardRestore(abstract)))

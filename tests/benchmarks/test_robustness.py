@@ -2,7 +2,6 @@ import json
 import subprocess
 import sys
 
-import numpy as np
 import pytest
 
 from benchmarks import robustness
@@ -87,8 +86,9 @@ def test_table_marks_nan_trials():
     assert "NaN 2" in t and "100.0 % [30, 100]" in t and "x 2 of 4" in t
 
 
-def test_loads_a_sweep_checkpoint_written_before_the_hyper_field(tmp_path):
-    # sweeps saved before RunState gained `hyper` (grid values) must still load
+def test_a_checkpoint_of_an_older_format_is_refused_by_name(tmp_path, monkeypatch):
+    # checkpoints written before RunState gained `hyper` (format v1) cannot be restored:
+    # one clear line, not an orbax traceback
     import jax
     import jax.numpy as jnp
 
@@ -99,10 +99,10 @@ def test_loads_a_sweep_checkpoint_written_before_the_hyper_field(tmp_path):
     keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(3), i))(jnp.arange(2))
     state = jax.vmap(lambda k: protocol.init_run(k, cfg))(keys)
     old = {k: v for k, v in state._asdict().items() if k != "hyper"}
-    old["success"] = jnp.asarray([False, True])
+    monkeypatch.setattr(checkpoint, "VERSION", 1)
     checkpoint.save(tmp_path / "checkpoints" / "elm-ac", old, robustness.FINISHED, {})
+    monkeypatch.undo()
     (tmp_path / "results.json").write_text(json.dumps(
         {"n_runs": 2, "seed": 3, "configs": {"elm-ac": C.to_dict(cfg)}}))
-    got = robustness.load_sweep(tmp_path, None, lambda m: None)["elm-ac"]
-    assert got.success.tolist() == [False, True]
-    np.testing.assert_array_equal(got.agents.actor.w1, state.agent.actor.w1)
+    with pytest.raises(robustness.UsageError, match="v2 checkpoint"):
+        robustness.load_sweep(tmp_path, None, lambda m: None)
