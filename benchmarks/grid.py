@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.sweep import UsageError, _positive_int, write_json
+from benchmarks.sweep import UsageError, _positive_int, parse_env_sets, parse_sets, write_json
 
 
 def parse_args(argv):
@@ -234,23 +234,8 @@ def main(argv=None) -> int:
         seed = _positive_int("--seed", args.seed, 0, 2**31 - 1)
         base = replace(C.preset(args.preset), env=args.env)
         base = C.for_algo(base, args.algo)
-        over = {}
-        for item in args.set:
-            if "=" not in item:
-                raise UsageError(f"--set takes FIELD=VALUE, got {item!r}")
-            k, v = item.split("=", 1)
-            over[k.strip()] = v.strip()
-        base = C.with_overrides(base, over)
-        env_over = []
-        for item in args.env_set:
-            if "=" not in item:
-                raise UsageError(f"--env-set takes PARAM=VALUE, got {item!r}")
-            k, v = item.split("=", 1)
-            try:
-                env_over.append((k.strip(), float(v)))
-            except ValueError:
-                raise UsageError(f"--env-set {k.strip()} must be a number, got {v!r}") from None
-        base = C.validate(replace(base, env_overrides=tuple(env_over)))
+        base = C.with_overrides(base, parse_sets(args.set))
+        base = C.validate(replace(base, env_overrides=parse_env_sets(args.env_set)))
         from benchmarks.sweep import _check_env_overrides
 
         _check_env_overrides(base)

@@ -28,7 +28,10 @@ import numpy as np
 _AC = ("im-elm-ac", "elm-ac")
 ALGO_PAIRS = {n: _AC for n in ("paper", "elm-ac-no-restart", "elm-ac-init1",
                                 "elm-ac-init1-no-restart", "elm-ac-restart-d5",
-                                "elm-ac-redraw-every-6")}
+                                "elm-ac-redraw-every-6", "control-no-learning",
+                                "control-random-search", "control-one-draw")}
+#: learning rates 0: the nets keep their random draw (no learning at all)
+_FROZEN = {"agent.lr_initial": 0.0, "agent.lr_final": 0.0, "agent.lr_decrement": 0.0}
 VARIANTS: dict[str, tuple[str, dict, dict]] = {
     "paper": ("the paper preset: actor-critic reading (action ELM Net(4,8,1) acts by its "
               "sign, evaluation ELM Net(5,8,1) J(s,u) by the eq. 4 TD error, fixed random "
@@ -48,6 +51,13 @@ VARIANTS: dict[str, tuple[str, dict, dict]] = {
     "elm-ac-redraw-every-6": ("control: re-drawn after every fall once 6 trials are in "
                               "(random search over ELMs, learning within a trial only)",
                               {"agent.stuck_diff": 1_000_000}, {}),
+    "control-no-learning": ("control: the paper preset with learning rates 0 (the re-draw "
+                            "rule alone: random search over ELMs)", _FROZEN, {}),
+    "control-random-search": ("control: no learning, both ELMs re-drawn after every fall "
+                              "(pure random search)",
+                              {**_FROZEN, "agent.stuck_diff": 1_000_000}, {}),
+    "control-one-draw": ("control: no learning, no re-drawing (one random ELM per run)",
+                         {**_FROZEN, "agent.reinit_when_stuck": False}, {}),
     "q-reading": ("Q reading (q-reading preset): FQI, Q = V + aF, 8 units, bang-bang, "
                   "tau 0.05", {}, {}),
     "solver-online": ("online RLS (OS-ELM) toward the eq. 7 target each step",

@@ -99,6 +99,31 @@ def _positive_int(name, text, lo=1, hi=1_000_000):
     return value
 
 
+def parse_sets(items) -> dict[str, str]:
+    """``--set FIELD=VALUE`` items -> {field: text}; the config coerces and checks them."""
+    out = {}
+    for item in items:
+        if "=" not in item:
+            raise UsageError(f"--set takes FIELD=VALUE, got {item!r}")
+        k, v = item.split("=", 1)
+        out[k.strip()] = v.strip()
+    return out
+
+
+def parse_env_sets(items) -> tuple[tuple[str, float], ...]:
+    """``--env-set PARAM=VALUE`` items -> ((param, value), ...), values as numbers."""
+    out = []
+    for item in items:
+        if "=" not in item:
+            raise UsageError(f"--env-set takes PARAM=VALUE, got {item!r}")
+        k, v = item.split("=", 1)
+        try:
+            out.append((k.strip(), float(v)))
+        except ValueError:
+            raise UsageError(f"--env-set {k.strip()!r} must be a number, got {v!r}") from None
+    return tuple(out)
+
+
 def build_configs(args):
     """CLI arguments -> {algo: Config}, validated (raises ConfigError / UsageError)."""
     import envs
@@ -112,25 +137,11 @@ def build_configs(args):
     C._check_choice("env", args.env, envs.names())
     base = C.preset(args.preset)
     base = replace(base, env=args.env)
-    overrides = {}
-    for item in args.set:
-        if "=" not in item:
-            raise UsageError(f"--set takes FIELD=VALUE, got {item!r}")
-        k, v = item.split("=", 1)
-        overrides[k.strip()] = v.strip()
+    overrides = parse_sets(args.set)
     proto = {k: v for k, v in overrides.items() if not k.startswith("agent.")}
     agent_over = {k: v for k, v in overrides.items() if k.startswith("agent.")}
     base = C.with_overrides(base, proto)
-    env_over = []
-    for item in args.env_set:
-        if "=" not in item:
-            raise UsageError(f"--env-set takes PARAM=VALUE, got {item!r}")
-        k, v = item.split("=", 1)
-        try:
-            env_over.append((k.strip(), float(v)))
-        except ValueError:
-            raise UsageError(f"--env-set {k.strip()!r} must be a number, got {v!r}") from None
-    base = replace(base, env_overrides=tuple(env_over))
+    base = replace(base, env_overrides=parse_env_sets(args.env_set))
     algos = (list(C.algo_names()) + [PPO] if args.algos == "all"
              else [a.strip() for a in args.algos.split(",")])
     if not algos or any(not a for a in algos):

@@ -5,13 +5,16 @@
 Reads ``results.json`` and ``runs_<algo>.npz`` (written by ``benchmarks.sweep``) and writes
 each figure as PNG and SVG into ``<out_dir>/figures/``:
 
-* ``fig5_states``: the four states over time (s) in a successful trial of im-q-elm (if no
-  run succeeded: the longest last trial, said so in the title);
-* ``fig6_value_error``: V(t) and the TD error over the first training steps of im-q-elm,
-  median and 10-90 % band over runs;
+The *main* algorithm is the first IM algorithm of :data:`PAIRS` in the sweep (the "paper"
+preset's ``im-elm-ac``, else ``im-q-elm``), *plain* its xi = 0 ablation.
+
+* ``fig5_states``: the four states over time (s) in a successful trial of the main
+  algorithm (if no run succeeded: the longest last trial, said so in the title);
+* ``fig6_value_error``: V(t) and the TD error over the first training steps of the main
+  algorithm, median and 10-90 % band over runs;
 * ``fig7_force``: the driving force (N) in the trial of Fig. 5;
-* ``fig8_value_compare`` / ``fig9_error_compare``: V and the TD error, IM-Q-ELM against the
-  plain-RL ablation q-elm (medians with 10-90 % bands);
+* ``fig8_value_compare`` / ``fig9_error_compare``: V and the TD error, the main algorithm
+  against plain RL and every other learner in the sweep (medians with 10-90 % bands);
 * ``trial_lengths``: trial length against trial number, median with 25-75 % and 10-90 %
   bands, for every algorithm present;
 * ``failures_ecdf``: the distribution (ECDF) of falls before success per algorithm, runs
@@ -31,7 +34,8 @@ import numpy as np
 #: (IM, plain) pairs in order of preference for the main figures: the headline reading
 #: first (the "paper" preset's), then the Q reading
 PAIRS = (("im-elm-ac", "elm-ac"), ("im-q-elm", "q-elm"))
-_COLORS = {"im-q-elm": "C0", "q-elm": "C1", "ase-ace": "C2", "adhdp": "C3"}
+_COLORS = {"im-elm-ac": "C0", "elm-ac": "C1", "im-q-elm": "C2", "q-elm": "C3",
+           "ase-ace": "C4", "adhdp": "C5"}
 _STATE_UNITS = (("theta", r"$\theta$", "rad"), ("theta_dot", r"$\dot\theta$", "rad/s"),
                 ("x", "$x$", "m"), ("x_dot", r"$\dot x$", "m/s"))
 
@@ -235,7 +239,9 @@ def _make(plt, results: dict, runs: dict, out_dir: Path) -> list[str]:
             ax.set_xlabel("training time [s] (step x dt)")
             ax.grid(alpha=0.3)
             ax.legend(fontsize=7, loc="best")
-            seeds = ", ".join(f"{nseeds[n]} seeds of {n}" for n in names)
+            counts = {nseeds[n] for n in names}
+            seeds = (f"{counts.pop()} seeds each" if len(counts) == 1
+                     else ", ".join(f"{nseeds[n]} seeds of {n}" for n in names))
             steps = runs[names[0]]["train_trace"].shape[1]
             if both:
                 if k == 0:

@@ -17,8 +17,11 @@
 # %% [markdown]
 # # IM-Q-ELM against the plain-RL ablation, on the same seeds
 #
-# The paper's ablation (Figs. 8 and 9): IM-Q-ELM (`im-q-elm`, reward R = ξ H + η r_ex of
-# eq. 6) against the same agent with the intrinsic term switched off (`q-elm`, ξ = 0).
+# The paper's ablation (Figs. 8 and 9): IM-Q-ELM (reward R = ξ H + η r_ex of eq. 6)
+# against the same agent with the intrinsic term switched off (ξ = 0). `READING` picks the
+# reading of the paper's learning rule (`docs/paper.md`, "Two readings"): the actor-critic
+# reading of the "paper" preset (`im-elm-ac` against `elm-ac`, the default) or the Q
+# reading (`im-q-elm` against `q-elm`, preset `q-reading`).
 # Both algorithms run the Table 2 protocol on the robot from the *same* PRNG keys (run i
 # uses `fold_in(seed, i)`), so the comparison is paired: success rate, trial length against
 # trial number, and the IM-minus-plain difference with paired bootstrap intervals and an
@@ -35,11 +38,15 @@ import os
 
 SIZE = os.environ.get("IMQELM_NOTEBOOK_SIZE", "full")
 SEED = 0  # base PRNG seed; run i uses fold_in(SEED, i) for both algorithms
+READING = os.environ.get("IMQELM_NOTEBOOK_READING", "actor-critic")  # or "q"
+PRESET, IM, PLAIN = (("paper", "im-elm-ac", "elm-ac") if READING == "actor-critic"
+                     else ("q-reading", "im-q-elm", "q-elm"))
 if SIZE == "small":
     N_SEEDS = 4
     OVERRIDES = {"protocol.max_failures": 5, "protocol.success_steps": 300,
-                 "protocol.chunk_steps": 256, "protocol.trace_steps": 64,
-                 "agent.replay_size": 256}
+                 "protocol.chunk_steps": 256, "protocol.trace_steps": 64}
+    if READING != "actor-critic":
+        OVERRIDES["agent.replay_size"] = 256
 else:
     N_SEEDS = 256
     OVERRIDES = {}  # the paper preset and protocol: 15000 steps, 200 falls
@@ -56,9 +63,9 @@ from imqelm_jax import config as C
 from imqelm_jax import stats
 from imqelm_jax.protocol import env_params
 
-base = C.with_overrides(C.preset("q-reading"), OVERRIDES)
+base = C.with_overrides(C.preset(PRESET), OVERRIDES)
 dt = float(env_params(base)[1].dt)  # control period, s
-cfgs = {algo: C.validate(C.for_algo(base, algo)) for algo in ("im-q-elm", "q-elm")}
+cfgs = {algo: C.validate(C.for_algo(base, algo)) for algo in (IM, PLAIN)}
 p = base.protocol
 print(f"size {SIZE}: {N_SEEDS} seeds, success = {p.success_steps} steps, "
       f"budget = {p.max_failures} falls")
@@ -88,7 +95,7 @@ def trial_matrix(per_run):
 
 
 fig, ax = plt.subplots(figsize=(7, 3.5))
-for algo, color in (("im-q-elm", "C0"), ("q-elm", "C1")):
+for algo, color in ((IM, "C0"), (PLAIN, "C1")):
     tl = trial_matrix(runs[algo])
     keep = np.isfinite(tl).any(axis=0)
     k = np.arange(1, tl.shape[1] + 1)[keep]
@@ -112,7 +119,7 @@ plt.show()
 # Below it, the per-run difference in mean trial length, with a bootstrap interval.
 
 # %%
-a, b = runs["im-q-elm"], runs["q-elm"]
+a, b = runs[IM], runs[PLAIN]
 cap = base.protocol.max_failures + 1
 diff = stats.paired_difference(a["success"], b["success"],
                                np.where(a["success"], a["failures"], cap),
@@ -121,10 +128,10 @@ for key, value in diff.items():
     print(f"{key:>28s}: {value}")
 
 mean_len = {algo: np.nanmean(trial_matrix(r), axis=1) for algo, r in runs.items()}
-d_len = mean_len["im-q-elm"] - mean_len["q-elm"]
+d_len = mean_len[IM] - mean_len[PLAIN]
 lo, hi = stats.bootstrap_interval(d_len, np.mean)
-print(f"mean trial length per run: im-q-elm {mean_len['im-q-elm'].mean():.1f}, "
-      f"q-elm {mean_len['q-elm'].mean():.1f} steps; "
+print(f"mean trial length per run: {IM} {mean_len[IM].mean():.1f}, "
+      f"{PLAIN} {mean_len[PLAIN].mean():.1f} steps; "
       f"paired difference {d_len.mean():+.1f} [{lo:+.1f}, {hi:+.1f}] steps "
       f"({d_len.mean() * dt:+.2f} s)")
 
@@ -136,11 +143,11 @@ err = np.stack([rates - ci[:, 0], ci[:, 1] - rates])
 axes[0].bar(list(cfgs), rates, yerr=err, color=["C0", "C1"], capsize=4)
 axes[0].set_ylim(0, 1)
 axes[0].set_ylabel("success rate (Wilson 95 % CI)")
-axes[1].scatter(mean_len["q-elm"], mean_len["im-q-elm"], s=10)
-m = np.nanmax([mean_len["q-elm"].max(), mean_len["im-q-elm"].max()])
+axes[1].scatter(mean_len[PLAIN], mean_len[IM], s=10)
+m = np.nanmax([mean_len[PLAIN].max(), mean_len[IM].max()])
 axes[1].plot([0, m], [0, m], color="0.5", lw=0.8, ls="--")
-axes[1].set_xlabel("q-elm mean trial length [steps]")
-axes[1].set_ylabel("im-q-elm mean trial length [steps]")
+axes[1].set_xlabel(f"{PLAIN} mean trial length [steps]")
+axes[1].set_ylabel(f"{IM} mean trial length [steps]")
 axes[1].set_title("same seed, one point per run", fontsize=9)
 fig.tight_layout()
 plt.show()
