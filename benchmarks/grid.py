@@ -184,11 +184,14 @@ def make_figure(points: list[dict], names: list[str], out_dir: Path, caption: st
             ax.set_yticks(range(len(va)), [f"{v:g}" for v in va])
             ax.set_xlabel(b)
             ax.set_ylabel(a)
+            lo, hi = np.nanmin(m), np.nanmax(m)
             for i in range(len(va)):
                 for j in range(len(vb)):
                     if np.isfinite(m[i, j]):
+                        # dark text on viridis' light (high) end, light text on its dark end
+                        light = hi > lo and (m[i, j] - lo) / (hi - lo) > 0.6
                         ax.text(j, i, fmt.format(m[i, j]), ha="center", va="center",
-                                color="w", fontsize=8)
+                                color="k" if light else "w", fontsize=8)
             fig.colorbar(im, ax=ax, label=label)
             ax.set_title(label)
     else:

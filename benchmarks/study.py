@@ -26,31 +26,35 @@ import numpy as np
 # (im-elm-ac, elm-ac) pair; every other variant overrides the "q-reading" preset and runs
 # im-q-elm / q-elm
 _AC = ("im-elm-ac", "elm-ac")
-ALGO_PAIRS = {n: _AC for n in ("paper", "elm-ac-no-restart", "elm-ac-init1",
+ALGO_PAIRS = {n: _AC for n in ("paper", "elm-ac-xi0.5", "elm-ac-no-restart", "elm-ac-init1",
                                 "elm-ac-init1-no-restart", "elm-ac-restart-d5",
                                 "elm-ac-redraw-every-6", "control-no-learning",
                                 "control-random-search", "control-one-draw")}
+#: the IM weights of the first preset (xi 0.5, lam 1), at which the elm-ac-* rows were run
+_XI05 = {"agent.xi": 0.5, "agent.lam": 1.0}
 #: learning rates 0: the nets keep their random draw (no learning at all)
 _FROZEN = {"agent.lr_initial": 0.0, "agent.lr_final": 0.0, "agent.lr_decrement": 0.0}
 VARIANTS: dict[str, tuple[str, dict, dict]] = {
     "paper": ("the paper preset: actor-critic reading (action ELM Net(4,8,1) acts by its "
               "sign, evaluation ELM Net(5,8,1) J(s,u) by the eq. 4 TD error, fixed random "
               "hidden layers U[-2, 2], output weights by gradient steps, gamma 0.86, band "
-              "reward), both ELMs re-drawn when the last 6 trials' lengths lie within 100 "
-              "steps", {}, {}),
-    "elm-ac-no-restart": ("the paper preset without re-drawing (one random hidden layer "
-                          "per run)", {"agent.reinit_when_stuck": False}, {}),
-    "elm-ac-init1": ("the paper preset with hidden weights U[-1, 1] (Si & Wang's range)",
-                     {"agent.init_range": 1.0}, {}),
-    "elm-ac-init1-no-restart": ("hidden weights U[-1, 1], no re-drawing (the first "
-                                "actor-critic reading)",
-                                {"agent.init_range": 1.0, "agent.reinit_when_stuck": False},
-                                {}),
-    "elm-ac-restart-d5": ("re-drawn when the last 6 trials lie within 5 steps (Si & Wang's "
-                          "released rule)", {"agent.stuck_diff": 5}, {}),
-    "elm-ac-redraw-every-6": ("control: re-drawn after every fall once 6 trials are in "
-                              "(random search over ELMs, learning within a trial only)",
-                              {"agent.stuck_diff": 1_000_000}, {}),
+              "reward, IM with xi 2, lam 4), both ELMs re-drawn when the last 6 trials' "
+              "lengths lie within 100 steps", {}, {}),
+    "elm-ac-xi0.5": ("the paper preset at xi 0.5, lam 1 (the first preset)", _XI05, {}),
+    "elm-ac-no-restart": ("xi 0.5, lam 1, without re-drawing (one random hidden layer "
+                          "per run)", {**_XI05, "agent.reinit_when_stuck": False}, {}),
+    "elm-ac-init1": ("xi 0.5, lam 1, hidden weights U[-1, 1] (Si & Wang's range)",
+                     {**_XI05, "agent.init_range": 1.0}, {}),
+    "elm-ac-init1-no-restart": ("xi 0.5, lam 1, hidden weights U[-1, 1], no re-drawing (the "
+                                "first actor-critic reading)",
+                                {**_XI05, "agent.init_range": 1.0,
+                                 "agent.reinit_when_stuck": False}, {}),
+    "elm-ac-restart-d5": ("xi 0.5, lam 1, re-drawn when the last 6 trials lie within 5 "
+                          "steps (Si & Wang's released rule)",
+                          {**_XI05, "agent.stuck_diff": 5}, {}),
+    "elm-ac-redraw-every-6": ("xi 0.5, lam 1, re-drawn after every fall once 6 trials are "
+                              "in (random search over ELMs, learning within a trial only)",
+                              {**_XI05, "agent.stuck_diff": 1_000_000}, {}),
     "control-no-learning": ("control: the paper preset with learning rates 0 (the re-draw "
                             "rule alone: random search over ELMs)", _FROZEN, {}),
     "control-random-search": ("control: no learning, both ELMs re-drawn after every fall "
@@ -179,6 +183,16 @@ def markdown(results: dict, n_seeds: int, env: str) -> str:
             f"{100 * pl['success_rate']:.1f} % | {_fmt(pl['mean_trial_length'], 0)} | "
             f"{100 * d['success_rate_diff']:+.1f} [{100 * d['success_rate_diff_ci95'][0]:+.1f}, "
             f"{100 * d['success_rate_diff_ci95'][1]:+.1f}] |")
+    lines += [
+        "",
+        "Reading the table: the `control-*` rows learn nothing (learning rates 0); they "
+        "measure what random ELM draws alone achieve under this protocol and robot, so each "
+        "actor-critic row is to be read against the control with the same re-draw rule "
+        "(`paper` against `control-no-learning`, `elm-ac-redraw-every-6` against "
+        "`control-random-search`, `elm-ac-no-restart` against `control-one-draw`). For the "
+        "no-learning controls IM and plain are the same agent (xi only enters through "
+        "learning), so their two columns agree.",
+    ]
     return "\n".join(lines) + "\n"
 
 

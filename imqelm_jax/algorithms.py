@@ -29,17 +29,21 @@ def paper_elm_ac():
     """The ELM actor-critic reading as the "paper" preset runs it.
 
     Within the paper's structure: 8 hidden units per ELM (frozen: extreme learning
-    machines), gamma 0.86, the §4.1 band reward. Our choices (measured in
-    ``docs/learning.md``): the IM weight xi = 0.5; random hidden weights drawn from
-    U[-2, 2] on the scaled inputs (``init_range``; U[-1, 1], Si & Wang's range, leaves the
-    bipolar units nearly linear over the visited states); and both ELMs re-drawn when
-    learning stalls (``reinit_when_stuck``: the last 6 trials' lengths all within 100 steps
-    of each other), the ELM way to leave a bad random hidden layer. Chosen on seeds 0-63 of
-    a 64-seed screen (``docs/learning.md`` has the 256-seed rows)."""
+    machines), gamma 0.86, the §4.1 band reward. Our choices, where the paper gives no
+    value (measured in ``docs/learning.md`` and the README's grid): the IM weights of eqs.
+    1 and 6, xi = 2 and lam = 4 (eta = 1); random hidden weights drawn from U[-2, 2] on
+    the scaled inputs (``init_range``; with U[-1, 1], Si & Wang's range, fewer runs
+    balance; the evaluation ELM's hidden layer is then rescaled once, at the first step,
+    to max |w| = 1 by Si & Wang's critic weight clip, and fixed from there on); and both
+    ELMs re-drawn when learning stalls (``reinit_when_stuck``: the last 6 trials' lengths
+    all within 100 steps of each other), the ELM way to leave a bad random hidden layer.
+    Chosen on seeds 0-63 (a 64-seed screen and a 64-seed xi x lam grid); 1024 other seeds
+    (``--seed 1``) check it."""
     from imqelm_jax.baselines import adhdp
 
     return adhdp.ADHDPConfig(n_hidden=8, gamma=0.86, reward="band", freeze_hidden=True,
-                             xi=0.5, init_range=2.0, reinit_when_stuck=True, stuck_diff=100)
+                             xi=2.0, lam=4.0, init_range=2.0, reinit_when_stuck=True,
+                             stuck_diff=100)
 
 
 def register(alg: Algorithm) -> None:

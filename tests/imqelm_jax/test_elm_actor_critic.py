@@ -30,9 +30,16 @@ def test_hidden_layers_stay_fixed_and_output_weights_learn():
     runner = P.make_runner(cfg)
     keys = jax.random.split(jax.random.PRNGKey(0), 2)
     start = runner.init(keys)
+    first = jax.device_get(runner.chunk(runner.init(keys), jnp.asarray(0, jnp.int32)))
     end = P.run_batch(runner, keys)
+    # the action ELM's hidden layer never changes
+    np.testing.assert_array_equal(start.agent.actor.w1, end.agent.actor.w1)
+    # the evaluation ELM's is rescaled once, at the first step, by Si & Wang's weight clip
+    # (max |w| > critic_weight_clip = 1.5 when drawn from U[-2, 2]), then stays fixed
+    c0, c1 = np.asarray(start.agent.critic.w1), np.asarray(first.agent.critic.w1)
+    np.testing.assert_allclose(c1, c0 / np.abs(c0).max(axis=(1, 2), keepdims=True), rtol=1e-6)
+    np.testing.assert_array_equal(c1, end.agent.critic.w1)
     for net in ("actor", "critic"):
-        np.testing.assert_array_equal(getattr(start.agent, net).w1, getattr(end.agent, net).w1)
         assert not np.allclose(getattr(start.agent, net).w2, getattr(end.agent, net).w2)
 
 
