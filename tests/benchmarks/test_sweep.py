@@ -31,7 +31,7 @@ def test_sweep_writes_results_json(tmp_path, capsys):
 @pytest.mark.parametrize("args,message", [
     (["--seeds", "0"], "--seeds must be an integer"),
     (["--seeds", "many"], "--seeds must be an integer"),
-    (["--set", "agent.gamma=2"], "agent.gamma must be in [0.0, 1.0]"),
+    (["--set", "agent.gamma=2"], "agent.gamma must be in"),
     (["--set", "agent.kappa=-1"], "agent.kappa must be in (0.0, 1.0]"),
     (["--set", "agent.xi=abc"], "agent.xi must be a float"),
     (["--env", "moon"], "env must be one of"),

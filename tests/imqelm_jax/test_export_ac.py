@@ -27,13 +27,17 @@ ALGO = "im-elm-ac"
 
 @pytest.fixture(scope="module")
 def sweep_dir(tmp_path_factory):
-    """A real (tiny) sweep of im-elm-ac: 4 seeds, success at 200 steps, up to 30 falls."""
+    """A real (tiny) sweep of im-elm-ac: 4 seeds, success at 200 steps, up to 30 falls.
+    The first preset's settings (xi 0.5, lam 1, one random ELM per run) leave some runs
+    unsuccessful, which the refusal tests need; the "paper" preset balances them all."""
     from benchmarks import sweep
 
     out = tmp_path_factory.mktemp("acsweep")
     rc = sweep.main(["--algos", ALGO, "--seeds", "4", "--quiet", "--no-figures",
                      "--out", str(out), "--set", "protocol.success_steps=200",
-                     "--set", "protocol.max_failures=30", "--set", "protocol.chunk_steps=256"])
+                     "--set", "protocol.max_failures=30", "--set", "protocol.chunk_steps=256",
+                     "--set", "agent.xi=0.5", "--set", "agent.lam=1",
+                     "--set", "agent.reinit_when_stuck=false", "--set", "agent.init_range=1"])
     assert rc == 0
     with np.load(out / f"runs_{ALGO}.npz") as d:
         assert d["success"].any(), "the fixture sweep needs a successful run"
