@@ -157,6 +157,10 @@ def _fmt(x, d=1):
     return "-" if x is None or not np.isfinite(x) else f"{x:.{d}f}"
 
 
+def _signed(x, d=1):
+    return "-" if x is None or not np.isfinite(x) else f"{x:+.{d}f}"
+
+
 def markdown(results: dict, n_seeds: int, env: str) -> str:
     lines = [
         "# Learning study: the paper's open choices, measured",
@@ -166,11 +170,14 @@ def markdown(results: dict, n_seeds: int, env: str) -> str:
         "elm-ac-*) are the paper preset with the overrides shown, IM = im-elm-ac, plain = "
         "elm-ac (xi = 0); the others are the q-reading preset with the overrides shown, "
         "IM = im-q-elm, plain = q-elm; same seeds throughout. "
-        "Failures and balance time are over successful runs; CI = 95 % bootstrap interval.",
+        "Failures and balance time are over successful runs; CI = 95 % bootstrap interval; "
+        "the IM - plain falls difference counts a run that never succeeded as "
+        "max_failures + 1 falls.",
         "",
         "| variant | what it is | IM success | IM fails median [CI] | IM balance s | "
-        "IM mean trial | plain success | plain mean trial | IM - plain success [CI] |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "IM mean trial | plain success | plain fails median | plain mean trial | "
+        "IM - plain success [CI] | IM - plain fails median [CI] |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, r in results.items():
         im, pl = r["algorithms"]["im-q-elm"], r["algorithms"]["q-elm"]
@@ -180,9 +187,13 @@ def markdown(results: dict, n_seeds: int, env: str) -> str:
             f"| {name} | {r['description']} | {100 * im['success_rate']:.1f} % | "
             f"{_fmt(im['failures_median'])} [{_fmt(ci[0])}, {_fmt(ci[1])}] | "
             f"{_fmt(im['balance_time_s_median'], 2)} | {_fmt(im['mean_trial_length'], 0)} | "
-            f"{100 * pl['success_rate']:.1f} % | {_fmt(pl['mean_trial_length'], 0)} | "
+            f"{100 * pl['success_rate']:.1f} % | {_fmt(pl['failures_median'])} | "
+            f"{_fmt(pl['mean_trial_length'], 0)} | "
             f"{100 * d['success_rate_diff']:+.1f} [{100 * d['success_rate_diff_ci95'][0]:+.1f}, "
-            f"{100 * d['success_rate_diff_ci95'][1]:+.1f}] |")
+            f"{100 * d['success_rate_diff_ci95'][1]:+.1f}] | "
+            f"{_signed(d.get('failures_median_diff'))} "
+            f"[{_signed((d.get('failures_median_diff_ci95') or [None, None])[0])}, "
+            f"{_signed((d.get('failures_median_diff_ci95') or [None, None])[1])}] |")
     lines += [
         "",
         "Reading the table: the `control-*` rows learn nothing (learning rates 0); they "
