@@ -46,6 +46,11 @@ def test_paper_preset_values():
     # each algorithm of the sweep gets its reading's config from the one preset
     assert C.for_algo(paper, "im-q-elm").agent == replace(q, intrinsic=True)
     assert C.for_algo(paper, "elm-ac").agent == replace(a, intrinsic=False)
+    # the baselines start from their own published defaults, not from the preset
+    from imqelm_jax.baselines import adhdp, ase
+
+    assert C.for_algo(paper, "adhdp").agent == adhdp.ADHDPConfig()
+    assert C.for_algo(paper, "ase-ace").agent == ase.ASEConfig()
 
 
 def test_overrides_and_round_trip():
