@@ -339,6 +339,18 @@ _C_ACT = {
 }
 
 
+#: both kinds end alike: the force from the level index each defines, and the guard
+_C_FOOTER = (
+    "/* the controller: driving force in newtons for obs = {theta, theta_dot, x, x_dot} */",
+    "static inline float imqelm_force(const float obs[4]) {",
+    "    return imqelm_force_levels[imqelm_level_index(obs)] * imqelm_max_force;",
+    "}",
+    "",
+    "#endif /* IMQELM_CONTROLLER_H */",
+    "",
+)
+
+
 def _c_preamble(doc: dict, kind_comment: str, actor_critic: bool) -> list[str]:
     """The header's opening comment, include guard and format defines, for either kind."""
     p = doc["provenance"]
@@ -448,13 +460,7 @@ def c_header(doc: dict) -> str:
         "    return best;",
         "}",
         "",
-        "/* the controller: driving force in newtons for obs = {theta, theta_dot, x, x_dot} */",
-        "static inline float imqelm_force(const float obs[4]) {",
-        "    return imqelm_force_levels[imqelm_level_index(obs)] * imqelm_max_force;",
-        "}",
-        "",
-        "#endif /* IMQELM_CONTROLLER_H */",
-        "",
+        *_C_FOOTER,
     ]
     return "\n".join(lines)
 
@@ -519,13 +525,7 @@ def c_header_actor_critic(doc: dict) -> str:
         "    return imqelm_actor_u(obs) >= 0.0f ? 1 : 0;",
         "}",
         "",
-        "/* the controller: driving force in newtons for obs = {theta, theta_dot, x, x_dot} */",
-        "static inline float imqelm_force(const float obs[4]) {",
-        "    return imqelm_force_levels[imqelm_level_index(obs)] * imqelm_max_force;",
-        "}",
-        "",
-        "#endif /* IMQELM_CONTROLLER_H */",
-        "",
+        *_C_FOOTER,
     ]
     return "\n".join(lines)
 

@@ -131,6 +131,15 @@ def _band(ax, t, y, color, label, q=(10, 90), alpha=0.25):
     ax.plot(t, med, color=color, lw=1.2, label=f"{label}: median")
 
 
+def _seeds_caption(nseeds: dict, names) -> str:
+    """"256 seeds each of a, b", or "256 seeds of a, 64 seeds of b" when counts differ."""
+    names = list(names)
+    counts = {nseeds[n] for n in names}
+    if len(counts) == 1:
+        return f"{counts.pop()} seeds each of {', '.join(names)}"
+    return ", ".join(f"{nseeds[n]} seeds of {n}" for n in names)
+
+
 def _save(fig, fig_dir: Path, stem: str, written: list[str]) -> None:
     for ext in ("png", "svg"):
         p = fig_dir / f"{stem}.{ext}"
@@ -239,9 +248,7 @@ def _make(plt, results: dict, runs: dict, out_dir: Path) -> list[str]:
             ax.set_xlabel("training time [s] (step x dt)")
             ax.grid(alpha=0.3)
             ax.legend(fontsize=7, loc="best")
-            counts = {nseeds[n] for n in names}
-            seeds = (f"{counts.pop()} seeds each" if len(counts) == 1
-                     else ", ".join(f"{nseeds[n]} seeds of {n}" for n in names))
+            seeds = _seeds_caption(nseeds, names)
             steps = runs[names[0]]["train_trace"].shape[1]
             if both:
                 if k == 0:
@@ -293,7 +300,7 @@ def _make(plt, results: dict, runs: dict, out_dir: Path) -> list[str]:
     ax.set_ylabel(f"trial length [steps] (x {dt:g} s)")
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=7, loc="best")
-    seeds = ", ".join(f"{nseeds[n]} seeds of {n}" for n in runs)
+    seeds = _seeds_caption(nseeds, runs)
     ax.set_title(f"Trial length against trial number on {env}; {seeds}\n"
                  "quantiles over the runs that reached each trial", fontsize=10)
     _save(fig, fig_dir, "trial_lengths", written)
@@ -324,7 +331,7 @@ def _make(plt, results: dict, runs: dict, out_dir: Path) -> list[str]:
     ax.set_ylim(0, 1.02)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="lower right")
-    seeds = ", ".join(f"{nseeds[n]} seeds of {n}" for n in runs)
+    seeds = _seeds_caption(nseeds, runs)
     ax.set_title(f"Distribution of falls before success (ECDF) on {env}; {seeds}\n"
                  "runs that never succeeded are counted at the budget", fontsize=10)
     _save(fig, fig_dir, "failures_ecdf", written)
