@@ -1,7 +1,7 @@
 """Hyper-parameter grids in one job (issue 6): which lambda, xi, eta did the paper mean?
 
     python -m benchmarks.grid --grid agent.xi=0,0.1,0.5,1 --grid agent.lam=0.5,1,2
-    python -m benchmarks.grid --algo im-q-elm --grid agent.gamma=0.8,0.86,0.95 --seeds 32
+    python -m benchmarks.grid --algo im-q-discrete --grid agent.gamma=0.8,0.86,0.95 --seeds 32
     python -m benchmarks.grid --grid agent.xi=0,0.5 --grid agent.n_hidden=8,16
 
 Every grid point runs the same ``--seeds`` keys (run i of every point uses
@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.sweep import UsageError, _positive_int, parse_env_sets, parse_sets, write_json
+from imqelm_jax import outputs
 
 
 def parse_args(argv):
@@ -39,7 +40,8 @@ def parse_args(argv):
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--grid", action="append", default=[], metavar="FIELD=V1,V2,...",
                     help="a grid axis, e.g. agent.xi=0,0.1,0.5 (repeat for more axes)")
-    ap.add_argument("--algo", default="im-elm-ac", help=f"algorithm ({', '.join(algo_names())})")
+    ap.add_argument("--algo", default="im-q-elm",
+                    help=f"algorithm ({', '.join(algo_names())})")
     ap.add_argument("--env", default="twip", help="environment name (twip, cartpole)")
     ap.add_argument("--seeds", default="64", help="runs per grid point (>= 1)")
     ap.add_argument("--preset", default="paper", help=f"config preset ({', '.join(PRESETS)})")
@@ -229,6 +231,14 @@ def make_figure(points: list[dict], names: list[str], out_dir: Path, caption: st
 
 
 def main(argv=None) -> int:
+    try:
+        return _main(argv)
+    except outputs.WriteError as e:  # a full disk: the files written before are whole
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+
+
+def _main(argv) -> int:
     from imqelm_jax import config as C
 
     try:
@@ -281,7 +291,7 @@ def main(argv=None) -> int:
                f"{base.protocol.success_steps} steps")
     table = format_table(points, names, f"grid: {caption}")
     print(table)
-    (out / "grid.txt").write_text(table + "\n")
+    outputs.write_text(out / "grid.txt", table + "\n")
     if not args.no_figures:
         doc["figures"] = make_figure(points, names, out, caption)
         write_json(out / "grid.json", doc)

@@ -4,7 +4,7 @@ every controller whose training run succeeded, run frozen for the protocol's suc
 noise and pushes, in one vmapped job per algorithm (``imqelm_jax.robustness``)::
 
     python -m benchmarks.robustness --from results/default      # controllers of a sweep
-    python -m benchmarks.robustness --seeds 64 --algos im-elm-ac,elm-ac --out results/rob
+    python -m benchmarks.robustness --seeds 64 --algos im-elm-ac-grad,elm-ac-grad --out results/rob
 
 With ``--from DIR`` the trained states are restored from ``DIR/checkpoints/<algo>`` (the
 sweep's final batched state; ``DIR/results.json`` names the configs, seed and run count);
@@ -28,6 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
+from imqelm_jax import outputs
+
 #: sweep folder layout: the final state of an algorithm is checkpoint step FINISHED
 FINISHED = 10**9
 
@@ -44,7 +46,7 @@ def parse_args(argv):
                          "from (default: train them here)")
     ap.add_argument("--algos", default=None,
                     help="comma-separated algorithms (default: all in --from, else "
-                         "im-q-elm,q-elm,im-elm-ac,elm-ac)")
+                         "im-q-discrete,q-discrete,im-elm-ac-grad,elm-ac-grad)")
     ap.add_argument("--seeds", default="64", help="training: runs per algorithm (>= 1)")
     ap.add_argument("--seed", default="0", help="training: base PRNG seed")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
@@ -198,7 +200,7 @@ def train(args, out: Path, log, progress: bool) -> dict[str, Trained]:
     from imqelm_jax import config as C
 
     argv = ["--seeds", args.seeds, "--seed", args.seed,
-            "--algos", args.algos or "im-q-elm,q-elm,im-elm-ac,elm-ac"]
+            "--algos", args.algos or "im-q-discrete,q-discrete,im-elm-ac-grad,elm-ac-grad"]
     for s in args.set:
         argv += ["--set", s]
     for s in args.env_set:
@@ -382,6 +384,14 @@ def make_figure(doc: dict, out: Path) -> list[str]:
 
 
 def main(argv=None) -> int:
+    try:
+        return _main(argv)
+    except outputs.WriteError as e:  # a full disk: the files written before are whole
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+
+
+def _main(argv) -> int:
     from imqelm_jax import config as C
 
     args = parse_args(argv)
@@ -479,7 +489,7 @@ def main(argv=None) -> int:
         if bad:
             print(f"warning: {name}: {bad} trials ended on a NaN/inf state (counted as "
                   "failures)", file=sys.stderr)
-    (out / "robustness.txt").write_text(table + "\n")
+    outputs.write_text(out / "robustness.txt", table + "\n")
     if not args.no_figures and any(r["n_evaluated"] for r in doc["algorithms"].values()):
         doc["figures"] = make_figure(doc, out)
         print(f"wrote {len(doc['figures'])} figure files to {out / 'figures'}")

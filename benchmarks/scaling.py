@@ -2,7 +2,7 @@
 
     python -m benchmarks.scaling                         # 64, 256, 1024, 4096 seeds
     python -m benchmarks.scaling --sizes 64,256 --steps 512 --out /tmp/scaling
-    python -m benchmarks.scaling --algo im-q-elm --memory-limit-gib 24
+    python -m benchmarks.scaling --algo im-q-discrete --memory-limit-gib 24
 
 Each size runs in a fresh subprocess (``python -m benchmarks.scaling --one N``) so that
 its peak RSS is its own and not the largest batch measured so far. The child runs
@@ -58,7 +58,7 @@ def parse_args(argv):
     ap.add_argument("--sizes", default="64,256,1024,4096",
                     help="comma-separated seed counts, at least 2 distinct, each in "
                          f"[1, {MAX_SEEDS}]")
-    ap.add_argument("--algo", default="im-elm-ac",
+    ap.add_argument("--algo", default="im-elm-ac-grad",
                     help="registered algorithm (imqelm_jax.algorithms.names())")
     ap.add_argument("--steps", default="1024",
                     help="steps every run takes (a multiple of the algorithm's solve_every)")

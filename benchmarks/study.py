@@ -4,8 +4,8 @@
     python -m benchmarks.study --seeds 64 --variants paper,gamma-0.95
     python -m benchmarks.study --list
 
-Each variant is the paper preset with a few config overrides; every variant runs on the
-same seeds with IM on (im-q-elm) and off (q-elm). Writes ``<out>/study.json`` (after each
+Each variant is a preset with a few config overrides; every variant runs on the same seeds
+with IM on and off (each preset's pair, ``PAIRS``). Writes ``<out>/study.json`` (after each
 variant) and a Markdown table ``<doc>`` (default ``docs/learning.md``) generated from the
 runs: success rate, median failures with 95 % CI, balance time, mean trial length, and the
 IM-minus-plain difference.
@@ -21,26 +21,58 @@ from pathlib import Path
 
 import numpy as np
 
-# name -> (what it is, config overrides, env overrides). A variant whose name is in
-# ALGO_PAIRS is the actor-critic reading: overrides of the "paper" preset, run as the
-# (im-elm-ac, elm-ac) pair; every other variant overrides the "q-reading" preset and runs
-# im-q-elm / q-elm
-_AC = ("im-elm-ac", "elm-ac")
-ALGO_PAIRS = {n: _AC for n in ("paper", "elm-ac-xi0.5", "elm-ac-no-restart", "elm-ac-init1",
-                                "elm-ac-init1-no-restart", "elm-ac-restart-d5",
-                                "elm-ac-redraw-every-6", "control-no-learning",
-                                "control-random-search", "control-one-draw")}
-#: the IM weights of the first preset (xi 0.5, lam 1), at which the elm-ac-* rows were run
+# name -> (what it is, config overrides, env overrides). Each variant overrides one preset
+# (VARIANT_PRESET; the "paper" preset where not listed) and runs as that preset's
+# (IM on, IM off) pair (PAIRS) on the same seeds
+PAIRS = {"paper": ("im-q-elm", "q-elm"), "grad-ac": ("im-elm-ac-grad", "elm-ac-grad"),
+         "q-reading": ("im-q-discrete", "q-discrete")}
+#: the IM weights of the gradient reading's first preset (xi 0.5, lam 1), at which the
+#: elm-ac-* rows were run
 _XI05 = {"agent.xi": 0.5, "agent.lam": 1.0}
-#: learning rates 0: the nets keep their random draw (no learning at all)
+#: learning rates 0: the gradient reading's nets keep their random draw (no learning)
 _FROZEN = {"agent.lr_initial": 0.0, "agent.lr_final": 0.0, "agent.lr_decrement": 0.0}
+#: the closed-form learner without learning: its output weights keep their random draw
+_NO_LEARN = {"agent.learn": False}
+_EVERY_FALL = {"agent.reinit_when_stuck": True, "agent.stuck_diff": 1_000_000}
 VARIANTS: dict[str, tuple[str, dict, dict]] = {
-    "paper": ("the paper preset: actor-critic reading (action ELM Net(4,8,1) acts by its "
-              "sign, evaluation ELM Net(5,8,1) J(s,u) by the eq. 4 TD error, fixed random "
-              "hidden layers U[-2, 2], output weights by gradient steps, gamma 0.86, band "
-              "reward, IM with xi 2, lam 4), both ELMs re-drawn when the last 6 trials' "
-              "lengths lie within 100 steps", {}, {}),
-    "elm-ac-xi0.5": ("the paper preset at xi 0.5, lam 1 (the first preset)", _XI05, {}),
+    "paper": ("the paper preset: IM-Q-ELM solved in closed form (action ELM Net(4,8,1), "
+              "evaluation ELM Net(5,8,2) Q = V + (a - abar) F, fixed random hidden layers, "
+              "recursive least squares with forgetting, imqelm_jax/imqelm.py defaults)", {}, {}),
+    "paper-no-restart": ("the paper preset without re-drawing (one random hidden layer per "
+                         "run)", {"agent.reinit_when_stuck": False}, {}),
+    "paper-no-mirror": ("without the mirrored transition (-s, -a, r, -s')",
+                        {"agent.mirror": False}, {}),
+    "paper-rls": ("the evaluation ELM by regression on eq. 7's targets (RLS) instead of "
+                  "LSTD", {"agent.critic": "rls"}, {}),
+    "paper-wide-scale": ("inputs scaled by Si & Wang's 12 deg, 120 deg/s, 2.4 m, 1.5 m/s "
+                         "(the hidden units nearly linear where the robot balances)",
+                         {"agent.obs_scale": "0.2094,2.094,2.4,1.5"}, {}),
+    "paper-no-noise-decay": ("exploration noise 0.5 throughout (no decay per fall)",
+                             {"agent.noise_decay": 1.0}, {}),
+    "paper-fall-eq2": ("a fall valued as eq. 2's -1/(1 - gamma) (fall_scale 1)",
+                       {"agent.fall_scale": 1.0}, {}),
+    "paper-stuck-6": ("re-drawn when the last 6 trials (not 3) lie within 100 steps",
+                      {"agent.stuck_history": 6}, {}),
+    "paper-greedy-actor": ("the action ELM fitted to argmax_a Q (bang-bang targets), not to "
+                           "the gradient step", {"agent.actor_target": "greedy"}, {}),
+    "paper-bootstrap-max": ("eq. 5's max_a Q(s', a) as the bootstrap (not V under the "
+                            "policy)", {"agent.bootstrap": "max"}, {}),
+    "paper-continuous": ("21 force levels in [-1, 1] (a continuous force) instead of "
+                         "bang-bang", {"agent.force_levels": ",".join(
+                             f"{x / 10:g}" for x in range(-10, 11))}, {}),
+    "control-no-learning": ("control: the paper preset without learning (output weights "
+                            "keep their random draw; the re-draw rule alone)", _NO_LEARN, {}),
+    "control-random-search": ("control: no learning, both ELMs re-drawn after every fall "
+                              "(pure random search over the paper preset's ELMs)",
+                              {**_NO_LEARN, **_EVERY_FALL}, {}),
+    "control-one-draw": ("control: no learning, no re-drawing (one random ELM per run)",
+                         {**_NO_LEARN, "agent.reinit_when_stuck": False}, {}),
+    "grad-ac": ("the gradient actor-critic reading (grad-ac preset: action ELM acts by its "
+                "sign, evaluation ELM Net(5,8,1) J(s,u) by the eq. 4 TD error, fixed random "
+                "hidden layers U[-2, 2], output weights by up to 51 + 101 gradient steps a "
+                "step, gamma 0.86, band reward, IM with xi 2, lam 4), both ELMs re-drawn when "
+                "the last 6 trials' lengths lie within 100 steps", {}, {}),
+    "elm-ac-xi0.5": ("the grad-ac preset at xi 0.5, lam 1 (its first preset)", _XI05, {}),
     "elm-ac-no-restart": ("xi 0.5, lam 1, without re-drawing (one random hidden layer "
                           "per run)", {**_XI05, "agent.reinit_when_stuck": False}, {}),
     "elm-ac-init1": ("xi 0.5, lam 1, hidden weights U[-1, 1] (Si & Wang's range)",
@@ -55,15 +87,15 @@ VARIANTS: dict[str, tuple[str, dict, dict]] = {
     "elm-ac-redraw-every-6": ("xi 0.5, lam 1, re-drawn after every fall once 6 trials are "
                               "in (random search over ELMs, learning within a trial only)",
                               {**_XI05, "agent.stuck_diff": 1_000_000}, {}),
-    "control-no-learning": ("control: the paper preset with learning rates 0 (the re-draw "
-                            "rule alone: random search over ELMs)", _FROZEN, {}),
-    "control-random-search": ("control: no learning, both ELMs re-drawn after every fall "
-                              "(pure random search)",
-                              {**_FROZEN, "agent.stuck_diff": 1_000_000}, {}),
-    "control-one-draw": ("control: no learning, no re-drawing (one random ELM per run)",
-                         {**_FROZEN, "agent.reinit_when_stuck": False}, {}),
-    "q-reading": ("Q reading (q-reading preset): FQI, Q = V + aF, 8 units, bang-bang, "
-                  "tau 0.05", {}, {}),
+    "elm-ac-control-no-learning": ("control: the grad-ac preset with learning rates 0 (the "
+                                   "re-draw rule alone)", _FROZEN, {}),
+    "elm-ac-control-random-search": ("control: the grad-ac nets, no learning, re-drawn after "
+                                     "every fall (pure random search)",
+                                     {**_FROZEN, "agent.stuck_diff": 1_000_000}, {}),
+    "elm-ac-control-one-draw": ("control: the grad-ac nets, no learning, no re-drawing",
+                                {**_FROZEN, "agent.reinit_when_stuck": False}, {}),
+    "q-reading": ("discrete-action Q reading (q-reading preset): FQI, Q = V + aF, 8 units, "
+                  "bang-bang, tau 0.05", {}, {}),
     "solver-online": ("online RLS (OS-ELM) toward the eq. 7 target each step",
                       {"agent.solver": "online"}, {}),
     "solver-lstdq": ("LSTD-Q fixed point instead of FQI sweeps",
@@ -88,13 +120,31 @@ VARIANTS: dict[str, tuple[str, dict, dict]] = {
 }
 
 
+_GRAD = ("grad-ac", "elm-ac-xi0.5", "elm-ac-no-restart", "elm-ac-init1",
+         "elm-ac-init1-no-restart", "elm-ac-restart-d5", "elm-ac-redraw-every-6",
+         "elm-ac-control-no-learning", "elm-ac-control-random-search",
+         "elm-ac-control-one-draw")
+_Q = ("q-reading", "solver-online", "solver-lstdq", "head-single", "no-action-input",
+      "redraw", "scale-theta-only", "three-forces", "five-forces", "actor-acts", "hidden-32",
+      "gamma-0.95", "gamma-0.98")
+#: variant -> the preset it overrides
+VARIANT_PRESET = {v: "paper" for v in VARIANTS} | {v: "grad-ac" for v in _GRAD} | {
+    v: "q-reading" for v in _Q}
+
 #: the variants a default sweep runs (no overrides), which --from-sweep takes from it
-FROM_SWEEP = ("paper", "q-reading")
+FROM_SWEEP = ("paper", "grad-ac", "q-reading")
 
 
 def pair_of(name: str) -> tuple[str, str]:
     """The (IM on, IM off) algorithms of a variant."""
-    return ALGO_PAIRS.get(name, ("im-q-elm", "q-elm"))
+    return PAIRS[VARIANT_PRESET[name]]
+
+
+def base_config(name: str):
+    """The preset variant ``name`` overrides."""
+    from imqelm_jax import config as C
+
+    return C.preset(VARIANT_PRESET[name])
 
 
 def run_variant(name: str, n_seeds: int, seed: int, env: str, progress: bool, extra: dict):
@@ -103,23 +153,23 @@ def run_variant(name: str, n_seeds: int, seed: int, env: str, progress: bool, ex
     from imqelm_jax import stats
 
     _, overrides, env_over = VARIANTS[name]
-    base = replace(C.preset("paper" if name in ALGO_PAIRS else "q-reading"), env=env)
+    base = replace(base_config(name), env=env)
     base = C.with_overrides(base, {**overrides, **extra})
     base = replace(base, env_overrides=tuple(env_over.items()))
     out = {"description": VARIANTS[name][0], "overrides": overrides, "algorithms": {}}
     per = {}
     pair = pair_of(name)
-    for algo, label in zip(pair, ("im-q-elm", "q-elm"), strict=True):
+    for algo, label in zip(pair, ("im", "plain"), strict=True):
         cfg = C.validate(C.for_algo(base, algo))
         summary, per_run, _ = run_algo(cfg, n_seeds, seed, progress=progress)
         tl = per_run["trial_lengths"].astype(float)
         tl[tl < 0] = np.nan
         summary["mean_trial_length"] = float(np.nanmean(tl))
         summary["algorithm"] = algo
-        out["algorithms"][label] = summary  # "im-q-elm" / "q-elm" = the IM-on / IM-off side
+        out["algorithms"][label] = summary  # the IM-on / IM-off side
         per[label] = per_run
     cap = base.protocol.max_failures + 1
-    a, b = per["im-q-elm"], per["q-elm"]
+    a, b = per["im"], per["plain"]
     out["im_minus_plain"] = stats.paired_difference(
         a["success"], b["success"], np.where(a["success"], a["failures"], cap),
         np.where(b["success"], b["failures"], cap))
@@ -136,7 +186,7 @@ def variant_from_sweep(results: dict, name: str):
     out = {"description": VARIANTS[name][0], "overrides": {}, "algorithms": {},
            "from_sweep": True}
     per = {}
-    for algo, label in zip(pair_of(name), ("im-q-elm", "q-elm"), strict=True):
+    for algo, label in zip(pair_of(name), ("im", "plain"), strict=True):
         r = dict(algos[algo])
         pr = {k: np.asarray(v) for k, v in r.pop("per_run").items()}
         tl = pr["trial_lengths"].astype(float)
@@ -146,7 +196,7 @@ def variant_from_sweep(results: dict, name: str):
         out["algorithms"][label] = r
         per[label] = pr
     cap = algos[pair_of(name)[0]]["max_failures"] + 1
-    a, b = per["im-q-elm"], per["q-elm"]
+    a, b = per["im"], per["plain"]
     out["im_minus_plain"] = stats.paired_difference(
         a["success"], b["success"], np.where(a["success"], a["failures"], cap),
         np.where(b["success"], b["failures"], cap))
@@ -166,10 +216,12 @@ def markdown(results: dict, n_seeds: int, env: str) -> str:
         "# Learning study: the paper's open choices, measured",
         "",
         f"Generated by `python -m benchmarks.study --seeds {n_seeds} --env {env}`; every "
-        "number comes from the runs (see `study.json`). The actor-critic variants (paper, "
-        "elm-ac-*) are the paper preset with the overrides shown, IM = im-elm-ac, plain = "
-        "elm-ac (xi = 0); the others are the q-reading preset with the overrides shown, "
-        "IM = im-q-elm, plain = q-elm; same seeds throughout. "
+        "number comes from the runs (see `study.json`). The paper, paper-* and control-* "
+        "variants are the paper preset (the closed-form IM-Q-ELM) with the overrides shown, "
+        "IM = im-q-elm, plain = q-elm (xi = 0); grad-ac and elm-ac-* are the gradient "
+        "actor-critic reading (grad-ac preset; IM = im-elm-ac-grad, plain = elm-ac-grad); "
+        "the others are the q-reading preset (IM = im-q-discrete, plain = q-discrete); same "
+        "seeds throughout. "
         "Failures and balance time are over successful runs; CI = 95 % bootstrap interval; "
         "the IM - plain falls difference counts a run that never succeeded as "
         "max_failures + 1 falls.",
@@ -180,7 +232,7 @@ def markdown(results: dict, n_seeds: int, env: str) -> str:
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, r in results.items():
-        im, pl = r["algorithms"]["im-q-elm"], r["algorithms"]["q-elm"]
+        im, pl = r["algorithms"]["im"], r["algorithms"]["plain"]
         d = r["im_minus_plain"]
         ci = im["failures_median_ci95"]
         lines.append(
@@ -196,13 +248,14 @@ def markdown(results: dict, n_seeds: int, env: str) -> str:
             f"{_signed((d.get('failures_median_diff_ci95') or [None, None])[1])}] |")
     lines += [
         "",
-        "Reading the table: the `control-*` rows learn nothing (learning rates 0); they "
+        "Reading the table: the `control-*` and `elm-ac-control-*` rows learn nothing; they "
         "measure what random ELM draws alone achieve under this protocol and robot, so each "
-        "actor-critic row is to be read against the control with the same re-draw rule "
-        "(`paper` against `control-no-learning`, `elm-ac-redraw-every-6` against "
-        "`control-random-search`, `elm-ac-no-restart` against `control-one-draw`). For the "
-        "no-learning controls IM and plain are the same agent (xi only enters through "
-        "learning), so their two columns agree.",
+        "learning row is to be read against the control with the same re-draw rule "
+        "(`paper` against `control-no-learning` and `control-random-search`, "
+        "`paper-no-restart` against `control-one-draw`; `grad-ac` against "
+        "`elm-ac-control-no-learning`, `elm-ac-no-restart` against "
+        "`elm-ac-control-one-draw`). For the no-learning controls IM and plain are the same "
+        "agent (xi only enters through learning), so their two columns agree.",
     ]
     return "\n".join(lines) + "\n"
 
@@ -268,7 +321,7 @@ def main(argv=None) -> int:
         start_host_devices("all", n)
         for v in names:  # validate every variant before running any
             _, o, _ = VARIANTS[v]
-            base = C.preset("paper" if v in ALGO_PAIRS else "q-reading")
+            base = base_config(v)
             C.validate(C.with_overrides(replace(base, env=args.env), {**o, **extra}))
     except (C.ConfigError, UsageError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
@@ -283,8 +336,8 @@ def main(argv=None) -> int:
 
             results.update(json.loads((out / "study.json").read_text())["variants"])
         results[v] = run_variant(v, n, seed, args.env, not args.quiet, extra)
-        print(f"{v}: IM {100 * results[v]['algorithms']['im-q-elm']['success_rate']:.1f} %, "
-              f"plain {100 * results[v]['algorithms']['q-elm']['success_rate']:.1f} % "
+        print(f"{v}: IM {100 * results[v]['algorithms']['im']['success_rate']:.1f} %, "
+              f"plain {100 * results[v]['algorithms']['plain']['success_rate']:.1f} % "
               f"({time.perf_counter() - t0:.0f} s)", flush=True)
         write_json(out / "study.json", {"n_seeds": n, "env": args.env, "variants": results})
     md = markdown(results, n, args.env)

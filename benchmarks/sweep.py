@@ -1,7 +1,8 @@
 """The main job: the paper's Table 2 protocol for IM-Q-ELM and its plain-RL ablation over
 many seeds, as one batched job per algorithm.
 
-    python -m benchmarks.sweep       # robot, 256 seeds: im-elm-ac, elm-ac, im-q-elm, q-elm
+    python -m benchmarks.sweep       # robot, 256 seeds: im-q-elm, q-elm, random-search,
+                                     # im-elm-ac-grad, elm-ac-grad
     python -m benchmarks.sweep --env cartpole --seeds 64 --out results/cartpole
     python -m benchmarks.sweep --set agent.xi=0.2 --set protocol.max_failures=50
     python -m benchmarks.sweep --check --algos all  # validate, print the configs, run nothing
@@ -48,7 +49,11 @@ class _Parser(argparse.ArgumentParser):
 #: it runs through benchmarks.ppo and reports env steps and wall time to a 15000-step policy
 PPO = "brax-ppo"
 #: (IM on, IM off) pairs compared on the same seeds
-IM_PAIRS = (("im-elm-ac", "elm-ac"), ("im-q-elm", "q-elm"))
+IM_PAIRS = (("im-q-elm", "q-elm"), ("im-elm-ac-grad", "elm-ac-grad"),
+            ("im-q-discrete", "q-discrete"))
+#: the default --algos: the paper's learner and its ablation, the no-learning control, and
+#: the gradient reading beside them
+DEFAULT_ALGOS = "im-q-elm,q-elm,random-search,im-elm-ac-grad,elm-ac-grad"
 
 
 def parse_args(argv):
@@ -60,7 +65,7 @@ def parse_args(argv):
                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--env", default="twip", help="environment name (twip, cartpole)")
     ap.add_argument("--seeds", default="256", help="number of runs per algorithm (>= 1)")
-    ap.add_argument("--algos", default="im-elm-ac,elm-ac,im-q-elm,q-elm",
+    ap.add_argument("--algos", default=DEFAULT_ALGOS,
                     help=f"comma-separated algorithms, or 'all' ({', '.join(ALGOS)})")
     ap.add_argument("--preset", default="paper", help=f"config preset ({', '.join(PRESETS)})")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
@@ -262,6 +267,9 @@ def check_run_options(args, cfgs: dict, n_runs: int):
     except (OSError, ValueError, KeyError, TypeError):  # ValueError: bad JSON or UTF-8
         raise UsageError(f"--resume: {out / 'results.json'} is not a sweep's results "
                          "file") from None
+    for name, cfg in cfgs.items():
+        if _kept(previous.get(name), previous_cfgs.get(name), cfg, n_runs):
+            _check_runs_file(out / f"runs_{name}.npz")
     # the checkpoint's config is compared again after the compile (run_algo); comparing
     # it here too makes a resume with other options fail at once
     for name, cfg in cfgs.items():
@@ -278,6 +286,95 @@ def check_run_options(args, cfgs: dict, n_runs: int):
                              "options (config, --seed or --seeds); resume with the options "
                              "of the interrupted sweep")
     return every, devices, out, previous, previous_cfgs
+
+
+def _kept(old: dict | None, old_cfg, cfg, n_runs: int) -> bool:
+    """Whether the interrupted sweep's results of this algorithm are kept by --resume."""
+    from imqelm_jax import config as C
+
+    return (old is not None and old.get("n_runs") == n_runs
+            and old_cfg == json.loads(json.dumps(C.to_dict(cfg))))
+
+
+def _check_runs_file(path: Path) -> None:
+    """A kept algorithm's runs file is read whole (every array's CRC), so that a truncated
+    one stops the resume with its name, not the figures with a traceback. A missing one
+    is rebuilt from the algorithm's finished checkpoint (main)."""
+    from imqelm_jax.outputs import first_line
+
+    if not path.is_file():
+        return
+    try:
+        with np.load(path, allow_pickle=False) as d:
+            for k in d.files:
+                d[k]
+    except Exception as e:  # a damaged zip raises BadZipFile, EOFError, zlib.error, ...
+        raise UsageError(f"--resume: {path} is truncated or corrupt ({type(e).__name__}: "
+                         f"{first_line(e)}); delete it and resume again to rebuild it from "
+                         "the checkpoint") from None
+
+
+def resume_command(argv, out: Path) -> str:
+    """The command that resumes this sweep: its options with ``--out`` (or ``--resume``)
+    replaced by ``--resume OUT``."""
+    import shlex
+
+    keep, skip = [], False
+    for a in argv:
+        if skip:
+            skip = False
+        elif a in ("--out", "--resume"):
+            skip = True
+        elif not (a.startswith(("--out=", "--resume=")) or a == "--force"):
+            keep.append(a)
+    return shlex.join(["python", "-m", "benchmarks.sweep", *keep, "--resume", str(out)])
+
+
+class Interrupted(BaseException):
+    """SIGINT or SIGTERM: the sweep stops (a BaseException, like KeyboardInterrupt, so
+    that no ``except Exception`` on the way swallows it)."""
+
+    def __init__(self, signum: int, where: str = ""):
+        super().__init__(signum, where)
+        self.signum, self.where = signum, where
+
+
+class _Signals:
+    """SIGINT and SIGTERM while installed. Inside the chunk loop (``deferred``) the first
+    one only sets a flag: the chunk running ends, ``run_algo`` checkpoints there and the
+    sweep stops. Elsewhere (PPO, figures: nothing to checkpoint), and on a second signal,
+    :class:`Interrupted` is raised at once. The handler prints nothing: a print while the
+    main thread is inside one (the progress bar) raises a reentrant-call error."""
+
+    def __init__(self):
+        self.signum = None
+        self.deferred = False
+        self._old = {}
+
+    def __call__(self) -> bool:
+        return self.signum is not None
+
+    def _handle(self, signum, frame):
+        first = self.signum is None
+        self.signum = signum
+        if not (first and self.deferred):
+            raise Interrupted(signum)
+
+    def __enter__(self):
+        import signal
+
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                self._old[sig] = signal.signal(sig, self._handle)
+            except ValueError:  # not the main thread: the process keeps its handlers
+                pass
+        return self
+
+    def __exit__(self, *exc):
+        import signal
+
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
 
 
 def check_summary(args, cfgs: dict, n_runs: int, every: int, devices, out: Path) -> dict:
@@ -302,7 +399,7 @@ def check_summary(args, cfgs: dict, n_runs: int, every: int, devices, out: Path)
 
 def run_algo(cfg, n_runs: int, seed: int, progress: bool = True, ckpt_dir: Path | None = None,
              ckpt_every: int = 0, stop_after: int | None = None, resume: bool = True, devices=None,
-             grid: dict | None = None):
+             grid: dict | None = None, stop_requested=None):
     """One algorithm over ``n_runs`` seeds. Returns (summary dict, per-run dict, state).
 
     ``grid`` ({traceable agent field: P values}, e.g. ``{"xi": [0, 0.1], "lam": [1, 1]}``)
@@ -314,7 +411,9 @@ def run_algo(cfg, n_runs: int, seed: int, progress: bool = True, ckpt_dir: Path 
 
     With ``ckpt_dir``, the batched state is saved there every ``ckpt_every`` chunks and at
     the end, and a run found there is continued from its latest checkpoint (the config and
-    seed must match). ``stop_after`` (chunks) simulates an interruption for tests."""
+    seed must match). ``stop_after`` (chunks) simulates an interruption for tests.
+    ``stop_requested()`` (a signal arrived) is asked after each chunk: when true, the
+    state is checkpointed there (as ``stop_after`` does) and None is returned."""
     import jax
     import jax.numpy as jnp
 
@@ -362,15 +461,18 @@ def run_algo(cfg, n_runs: int, seed: int, progress: bool = True, ckpt_dir: Path 
         pass
 
     def on_chunk(st, i):
-        if ckpt_dir is not None and ckpt_every and i % ckpt_every == 0:
+        stopping = stop_requested is not None and stop_requested()
+        if ckpt_dir is not None and (ckpt_every and i % ckpt_every == 0 or stopping):
             checkpoint.save(ckpt_dir, st, i, meta)
-        if stop_after is not None and i >= stop_after:
+        if stopping or (stop_after is not None and i >= stop_after):
             raise _Stop
         if bar is not None:
-            d = int(jnp.sum(st.done))
+            # counted on the host from each device's shard: a jnp.sum of a sharded array
+            # is an all-reduce across the devices (docs/scaling.md)
+            d = int(np.asarray(st.done).sum())
             bar.n = d
             bar.set_postfix(steps=f"{i * cfg.protocol.chunk_steps}",
-                            ok=int(jnp.sum(st.success)))
+                            ok=int(np.asarray(st.success).sum()))
             bar.refresh()
 
     t1 = time.perf_counter()
@@ -378,10 +480,14 @@ def run_algo(cfg, n_runs: int, seed: int, progress: bool = True, ckpt_dir: Path 
         state = protocol.run_batch(runner, keys, state=state, start_chunk=start,
                                    on_chunk=on_chunk)
     except _Stop:
+        if bar is not None:
+            bar.close()  # so that the message after it starts on a line of its own
         return None
     jax.block_until_ready(state.t)
-    if ckpt_dir is not None:
-        checkpoint.save(ckpt_dir, state, 10**9, meta)  # the finished state
+    # resumed from the finished state (its runs file or results.json was not written):
+    # that step exists already, and orbax refuses to save a step twice
+    if ckpt_dir is not None and start < checkpoint.FINISHED:
+        checkpoint.save(ckpt_dir, state, checkpoint.FINISHED, meta)  # the finished state
     run_s = time.perf_counter() - t1
     if bar is not None:
         bar.close()
@@ -460,10 +566,11 @@ def _jsonable(x):
 
 
 def write_json(path: Path, obj) -> None:
-    """Atomic write: a crash mid-write never leaves a truncated results.json."""
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(_jsonable(obj), indent=1))
-    os.replace(tmp, path)
+    """Atomic write: a crash mid-write never leaves a truncated results.json; a failed
+    one raises ``outputs.WriteError`` naming the file."""
+    from imqelm_jax import outputs
+
+    outputs.write_json(path, _jsonable(obj))
 
 
 #: tests set this to interrupt a sweep after so many chunks of an algorithm
@@ -491,21 +598,36 @@ def save_runs(path: Path, state, per_run: dict) -> None:
         if elm_ is not None and hasattr(elm_, "beta"):
             for f in ("w", "b", "beta"):
                 arrays[f"{net}_{f}"] = np.asarray(getattr(elm_, f))
-    # the actor-critic reading (im-elm-ac, elm-ac, adhdp): bias-free nets Net(w1, w2); an
+    # the actor-critic reading (im-elm-ac-grad, elm-ac-grad, adhdp): bias-free nets Net(w1, w2); an
     # "ac_" prefix keeps them apart from the Q reading's action ELM ``actor_*``
     nets = {net: getattr(s.agent, net, None) for net in ("actor", "critic")}
     if all(hasattr(v, "w1") and hasattr(v, "w2") for v in nets.values()):
         for net, v in nets.items():
             for f in ("w1", "w2"):
                 arrays[f"ac_{net}_{f}"] = np.asarray(getattr(v, f))
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez_compressed(tmp, **arrays)
-    os.replace(tmp, path)
+    from imqelm_jax import outputs
+
+    outputs.savez(path, compressed=True, **arrays)
+
+
+def _comparisons(per_runs: dict, cfg) -> dict:
+    """IM minus plain on the same seeds, for each pair whose both runs are in."""
+    from imqelm_jax import stats
+
+    out = {}
+    for im, plain in IM_PAIRS:
+        if im in per_runs and plain in per_runs:
+            a, b = per_runs[im], per_runs[plain]
+            cap = cfg.protocol.max_failures + 1
+            out[f"{im} minus {plain}"] = stats.paired_difference(
+                a["success"], b["success"],
+                np.where(a["success"], a["failures"], cap),
+                np.where(b["success"], b["failures"], cap))
+    return out
 
 
 def main(argv=None) -> int:
     from imqelm_jax import config as C
-    from imqelm_jax import stats
 
     # every check before anything is compiled or written, so bad input fails in milliseconds
     try:
@@ -522,8 +644,29 @@ def main(argv=None) -> int:
                          indent=1))
         return 0
 
+    import signal
+
+    from imqelm_jax.outputs import WriteError
+
+    again = resume_command(sys.argv[1:] if argv is None else argv, out)
+    try:
+        with _Signals() as stop:
+            return _sweep(args, n_runs, cfgs, every, devices, out, previous, previous_cfgs,
+                          stop)
+    except Interrupted as e:
+        name = signal.Signals(e.signum).name
+        print(f"interrupted by {name}{e.where}; resume with: {again}", file=sys.stderr)
+        return 128 + e.signum
+    except WriteError as e:  # a full disk: what was written before is whole
+        print(f"error: {e}; once it can be written, resume with: {again}", file=sys.stderr)
+        return 1
+
+
+def _sweep(args, n_runs, cfgs, every, devices, out, previous, previous_cfgs, stop) -> int:
     import jax
 
+    from imqelm_jax import config as C
+    from imqelm_jax import outputs
     from imqelm_jax.protocol import env_params
 
     try:
@@ -555,22 +698,32 @@ def main(argv=None) -> int:
 
             shutil.rmtree(out / "checkpoints" / n)
 
+    stop.deferred = True  # a signal in the loop ends the chunk, then checkpoints
     for name, cfg in cfgs.items():
+        if stop():
+            raise Interrupted(stop.signum, f" before {name} started")
         old = previous.get(name)
-        same_cfg = previous_cfgs.get(name) == json.loads(json.dumps(C.to_dict(cfg)))
-        if old is not None and old.get("n_runs") == n_runs and same_cfg:
+        # a runs file deleted (or never written, the disk full) is rebuilt from the finished
+        # checkpoint by run_algo
+        if (_kept(old, previous_cfgs.get(name), cfg, n_runs)
+                and (out / f"runs_{name}.npz").is_file()):
             per_run = {k: np.asarray(v) for k, v in old["per_run"].items()}
             per_runs[name] = per_run
             doc["algorithms"][name] = old
+            # an interrupted sweep may have written this algorithm but not the comparison
+            doc["comparisons"].update(_comparisons(per_runs, cfg))
             print(f"{name}: finished in the interrupted sweep, kept", file=sys.stderr)
             continue
         try:
             res = run_algo(cfg, n_runs, int(args.seed), progress=not args.quiet,
                            ckpt_dir=out / "checkpoints" / name, ckpt_every=every,
-                           stop_after=_STOP_AFTER, devices=devices)
+                           stop_after=_STOP_AFTER, devices=devices, stop_requested=stop)
         except CheckpointError as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
+        if res is None and stop():
+            raise Interrupted(stop.signum, f" during {name} (its checkpoint is in "
+                                           f"{out / 'checkpoints' / name})")
         if res is None:
             print(f"{name}: stopped after {_STOP_AFTER} chunks (checkpoint kept)", file=sys.stderr)
             return 3
@@ -580,15 +733,11 @@ def main(argv=None) -> int:
         summary["max_failures"] = cfg.protocol.max_failures
         per_runs[name] = per_run
         doc["algorithms"][name] = {**summary, "per_run": per_run}
-        for im, plain in IM_PAIRS:
-            if im in per_runs and plain in per_runs:
-                a, b = per_runs[im], per_runs[plain]
-                cap = cfg.protocol.max_failures + 1
-                doc["comparisons"][f"{im} minus {plain}"] = stats.paired_difference(
-                    a["success"], b["success"],
-                    np.where(a["success"], a["failures"], cap),
-                    np.where(b["success"], b["failures"], cap))
+        doc["comparisons"].update(_comparisons(per_runs, cfg))
         write_json(out / "results.json", doc)
+    stop.deferred = False
+    if stop():
+        raise Interrupted(stop.signum, " after the last algorithm finished")
 
     if args.run_ppo:
         from benchmarks.ppo import run_ppo
@@ -611,7 +760,7 @@ def main(argv=None) -> int:
         if r.get("nonfinite_failures"):
             print(f"warning: {name}: {r['nonfinite_failures']} falls came from a NaN/inf state "
                   f"in {r['runs_with_nonfinite']} runs", file=sys.stderr)
-    (out / "table.txt").write_text(table + "\n")
+    outputs.write_text(out / "table.txt", table + "\n")
     if not args.no_figures and cfgs:  # the figures need a protocol algorithm's runs
         from imqelm_jax.figures import make_figures
 

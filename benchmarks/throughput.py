@@ -239,7 +239,7 @@ def profile_block(n_seeds: int, seed: int = 0, repeats: int = 3) -> dict:
 
     def block_steps(rs, u):
         def one(rs, u):
-            record, rs = protocol._step(rs, u, cfg, params)
+            record, rs = protocol._step(rs, u, cfg, params, A)
             return rs, record
 
         return jax.lax.scan(one, rs, u)

@@ -1,5 +1,8 @@
-"""IM-Q-ELM for one unbatched run: the eight-tuple {S, A, f, H, R, Q, V, p} of §3.1 and
-steps 2 to 7 of §3.3.
+"""The discrete-action Q reading of IM-Q-ELM (``im-q-discrete`` / ``q-discrete``, preset
+``q-reading``) for one unbatched run: the eight-tuple {S, A, f, H, R, Q, V, p} of §3.1 and
+steps 2 to 7 of §3.3, Q-learning over a discrete force set, acting greedily on Q. It
+never balances (``docs/learning.md``); the paper's learner as this project runs it is
+:mod:`imqelm_jax.imqelm` (``im-q-elm``).
 
 * S: the scaled observation ``[theta, theta_dot, x, x_dot] / obs_scale``.
 * A: the forces ``force_levels * max_force`` (a discrete set; the paper gives none).

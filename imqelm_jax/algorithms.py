@@ -1,9 +1,18 @@
 """The registry of learning algorithms the protocol can run.
 
-An algorithm is a module of pure, unbatched functions with the same signatures as
-:mod:`imqelm_jax.agent` (``init, act, act_greedy, observe, store, solve, on_failure``)
-plus a frozen config dataclass with a ``solve_every`` field (the protocol's block size).
-``im-q-elm`` and its plain-RL ablation ``q-elm`` are one module with one switch.
+An algorithm is a module of pure, unbatched functions (``init, act, act_greedy, observe,
+store, solve, on_failure``, optionally ``begin_chunk``) plus a frozen config dataclass with
+a ``solve_every`` field (the protocol's block size). Each IM learner and its plain-RL
+ablation are one module with one switch (``intrinsic``):
+
+* ``im-q-elm`` / ``q-elm``: the paper's learner, :mod:`imqelm_jax.imqelm` (closed form);
+* ``random-search``: the no-learning control over the same ELMs;
+* ``im-elm-ac-grad`` / ``elm-ac-grad``: the gradient actor-critic reading
+  (:mod:`imqelm_jax.baselines.adhdp` with frozen hidden layers);
+* ``im-q-discrete`` / ``q-discrete``: the discrete-action Q reading (:mod:`imqelm_jax.agent`);
+* ``ase-ace``, ``adhdp``: the literature's learners (:mod:`imqelm_jax.baselines`).
+
+The protocol resolves an algorithm once (:func:`get`) and passes its module down.
 """
 
 from __future__ import annotations
@@ -71,42 +80,79 @@ def _keep_or_default(cls):
     return adapt
 
 
+def _with_intrinsic(cls, default, on: bool, keep=None):
+    """adapt: the preset's agent config where it is a ``cls`` (and ``keep`` accepts it),
+    else ``default()``, with IM switched on or off."""
+
+    def adapt(a):
+        ok = isinstance(a, cls) and (keep is None or keep(a))
+        return dataclasses.replace(a if ok else default(), intrinsic=on)
+
+    return adapt
+
+
+def _random_search(a):
+    """The no-learning control as an algorithm: the paper preset's ELMs, output weights
+    never solved, both re-drawn after every fall (random search over random ELM actors)."""
+    from imqelm_jax import imqelm
+
+    a = a if isinstance(a, imqelm.IMQELMConfig) else imqelm.IMQELMConfig()
+    return dataclasses.replace(a, learn=False, reinit_when_stuck=True, stuck_diff=10**6)
+
+
 _loaded = False
 
 
 def _load_builtin() -> None:
+    """Registers the built-in algorithms (imported here, on first use, because their
+    modules import :mod:`imqelm_jax.config`, which asks this registry for names)."""
     global _loaded
     if _loaded:
         return
-    from imqelm_jax import agent
+    _loaded = True
+    from imqelm_jax import agent, imqelm
+    from imqelm_jax.baselines import adhdp, ase
     from imqelm_jax.config import AgentConfig, validate_agent
 
-    def im(on: bool):
-        def adapt(a):
-            a = a if isinstance(a, AgentConfig) else AgentConfig()
-            return dataclasses.replace(a, intrinsic=on)
-
-        return adapt
-
-    register(Algorithm("im-q-elm", agent, AgentConfig, validate_agent, im(True),
-                       "IM-Q-ELM: Q-learning with ELMs and the intrinsic reward of eq. 6"))
-    register(Algorithm("q-elm", agent, AgentConfig, validate_agent, im(False),
-                       "plain-RL ablation: the same agent with xi = 0 (Figs. 8, 9)"))
-    from imqelm_jax.baselines import adhdp
-
-    def elm_ac(on: bool):
-        def adapt(a):
-            a = (a if isinstance(a, adhdp.ADHDPConfig) and a.freeze_hidden
-                 else paper_elm_ac())
-            return dataclasses.replace(a, intrinsic=on)
-
-        return adapt
-
-    register(Algorithm("im-elm-ac", adhdp, adhdp.ADHDPConfig, adhdp.validate, elm_ac(True),
-                       "IM-Q-ELM read as an ELM actor-critic: action ELM Net(4,8,1) and "
+    cf = imqelm.IMQELMConfig
+    register(Algorithm("im-q-elm", imqelm, cf, imqelm.validate,
+                       _with_intrinsic(cf, cf, True),
+                       "IM-Q-ELM, the paper's learner: action ELM Net(4,8,1) and evaluation "
+                       "ELM Net(5,8,2) with fixed random hidden layers, both solved in closed "
+                       "form (recursive least squares / LSTD), R = xi H + eta r (eq. 6)"))
+    register(Algorithm("q-elm", imqelm, cf, imqelm.validate, _with_intrinsic(cf, cf, False),
+                       "the same closed-form learner with xi = 0 (plain RL, Figs. 8, 9)"))
+    register(Algorithm("random-search", imqelm, cf, imqelm.validate, _random_search,
+                       "control: no learning, the paper preset's random ELMs re-drawn after "
+                       "every fall (random search)"))
+    register(Algorithm("im-elm-ac-grad", adhdp, adhdp.ADHDPConfig, adhdp.validate,
+                       _with_intrinsic(adhdp.ADHDPConfig, paper_elm_ac, True,
+                                       keep=lambda a: a.freeze_hidden),
+                       "the gradient actor-critic reading: action ELM Net(4,8,1) and "
                        "evaluation ELM Net(5,8,1) with fixed random hidden layers, output "
-                       "weights by the eq. 4 TD error, R = xi H + eta r (eq. 6)"))
-    register(Algorithm("elm-ac", adhdp, adhdp.ADHDPConfig, adhdp.validate, elm_ac(False),
-                       "the same ELM actor-critic with xi = 0 (plain RL)"))
-    _loaded = True
-    from imqelm_jax import baselines  # noqa: F401  (registers ase-ace and adhdp)
+                       "weights by Si & Wang's gradient cycles, R = xi H + eta r (eq. 6)"))
+    register(Algorithm("elm-ac-grad", adhdp, adhdp.ADHDPConfig, adhdp.validate,
+                       _with_intrinsic(adhdp.ADHDPConfig, paper_elm_ac, False,
+                                       keep=lambda a: a.freeze_hidden),
+                       "the same gradient actor-critic with xi = 0 (plain RL)"))
+    register(Algorithm("im-q-discrete", agent, AgentConfig, validate_agent,
+                       _with_intrinsic(AgentConfig, AgentConfig, True),
+                       "the discrete-action Q reading: Q-learning over a force set with the "
+                       "evaluation ELM, FQI solves over a replay buffer, eq. 6"))
+    register(Algorithm("q-discrete", agent, AgentConfig, validate_agent,
+                       _with_intrinsic(AgentConfig, AgentConfig, False),
+                       "the discrete-action Q reading with xi = 0"))
+    # the literature's learners (imqelm_jax.baselines)
+    register(Algorithm("ase-ace", ase, ase.ASEConfig, ase.validate,
+                       _keep_or_default(ase.ASEConfig),
+                       "ASE/ACE on 162 boxes (Barto, Sutton & Anderson 1983; pole.c)"))
+
+    def adhdp_config(agent_cfg):
+        # the gradient reading's config is an ADHDPConfig too (frozen hidden layers): the
+        # baseline keeps only Si & Wang's trainable nets, else their published defaults
+        if isinstance(agent_cfg, adhdp.ADHDPConfig) and not agent_cfg.freeze_hidden:
+            return agent_cfg
+        return adhdp.ADHDPConfig()
+
+    register(Algorithm("adhdp", adhdp, adhdp.ADHDPConfig, adhdp.validate, adhdp_config,
+                       "direct HDP / ADHDP: action net 4-6-1, critic 5-6-1 (Si & Wang 2001)"))

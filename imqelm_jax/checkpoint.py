@@ -8,49 +8,121 @@ continuing from a checkpoint gives the same result as never stopping.
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
 import json
+import logging
 from pathlib import Path
 from typing import Any
 
 import jax
 import numpy as np
 
+from imqelm_jax.outputs import WriteError, first_line, is_disk_full, write_json
+
 FORMAT = "imqelm-sweep-checkpoint"
 #: 2: RunState gained ``hyper`` (traced grid values); v1 checkpoints do not restore
 VERSION = 2
+#: the step a sweep saves an algorithm's finished state as
+FINISHED = 10**9
 
 
 class CheckpointError(RuntimeError):
     """A missing, unreadable or foreign checkpoint; the message names the folder."""
 
 
+@contextlib.contextmanager
+def _orbax_quiet():
+    """orbax logs the tracebacks of a failed write or read (absl, level ERROR) before it
+    raises; the caller reports the failure in one line naming the file instead."""
+    log = logging.getLogger("absl")
+    level = log.level
+    log.setLevel(logging.CRITICAL)
+    try:
+        yield
+    finally:
+        log.setLevel(level)
+
+
+def _closed_loop_noise(exc_type, exc, tb) -> bool:
+    """tensorstore's callbacks for the reads or writes still in flight when an orbax
+    restore or save fails call into the event loop that orbax has closed by then, and
+    print that RuntimeError as a traceback, after the one-line error reporting the failure."""
+    if exc_type is not RuntimeError or str(exc) != "Event loop is closed":
+        return False
+    while tb is not None:
+        if tb.tb_frame.f_code.co_name == "call_soon_threadsafe":
+            return True
+        tb = tb.tb_next
+    return False
+
+
+def _hide_closed_loop_noise() -> None:
+    """Installs (once) a ``sys.unraisablehook`` that drops :func:`_closed_loop_noise`;
+    tensorstore reports those through it (``PyErr_WriteUnraisable``)."""
+    import sys
+
+    previous = sys.unraisablehook
+    if getattr(previous, "_imqelm_hides_closed_loop", False):
+        return
+
+    def hook(unraisable):
+        if not _closed_loop_noise(unraisable.exc_type, unraisable.exc_value,
+                                  unraisable.exc_traceback):
+            previous(unraisable)
+
+    hook._imqelm_hides_closed_loop = True
+    sys.unraisablehook = hook
+
+
 def _manager(directory: Path, max_to_keep: int = 1):
     import orbax.checkpoint as ocp
 
+    _hide_closed_loop_noise()
     return ocp.CheckpointManager(
         Path(directory).absolute(),
         options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True),
     )
 
 
+@_orbax_quiet()
 def save(directory: Path, state, next_chunk: int, meta: dict[str, Any]) -> None:
     """Saves ``state`` as step ``next_chunk`` and waits until it is committed, so a kill
-    right after returns loses nothing that was saved."""
+    right after returns loses nothing that was saved.
+
+    A save that fails (a full disk) raises :class:`~imqelm_jax.outputs.WriteError` naming
+    the step's folder; orbax commits a step by renaming its temporary folder, and deletes
+    the older step only after that, so the previous checkpoint is still there to resume
+    from."""
     import orbax.checkpoint as ocp
 
-    mngr = _manager(directory)
     body = {"format": FORMAT, "version": VERSION, "next_chunk": int(next_chunk), **meta}
-    mngr.save(int(next_chunk), args=ocp.args.Composite(
-        state=ocp.args.StandardSave(jax.device_get(state)),
-        meta=ocp.args.JsonSave(json.loads(json.dumps(body, default=_plain)))), force=True)
-    mngr.wait_until_finished()
-    mngr.close()
+    host_state = jax.device_get(state)
+    target = Path(directory).absolute() / str(int(next_chunk))
+    try:
+        mngr = _manager(directory)
+        try:
+            mngr.save(int(next_chunk), args=ocp.args.Composite(
+                state=ocp.args.StandardSave(host_state),
+                meta=ocp.args.JsonSave(json.loads(json.dumps(body, default=_plain)))),
+                force=True)
+            mngr.wait_until_finished()
+        finally:
+            mngr.close()
+        _write_digest(target)
+    except Exception as e:
+        if isinstance(e, WriteError):
+            raise
+        if isinstance(e, OSError) or is_disk_full(e):
+            raise WriteError(target, e) from e
+        raise
 
 
 #: orbax writes this into a checkpoint's temporary folder just before the atomic rename
 COMMIT_FILE = "commit_success.txt"
 
 
+@_orbax_quiet()
 def latest(directory: Path) -> int | None:
     """The newest finished step in ``directory`` (None: none).
 
@@ -74,6 +146,7 @@ def latest(directory: Path) -> int | None:
     return steps[0] if steps else None
 
 
+@_orbax_quiet()
 def read_meta(directory: Path) -> dict | None:
     """The JSON part of the latest checkpoint (config, seed, run count, next chunk), without
     the state: cheap enough to check a --resume before anything is compiled. None: no
@@ -83,16 +156,19 @@ def read_meta(directory: Path) -> dict | None:
     step = latest(directory)
     if step is None:
         return None
+    verify(directory, step)
     mngr = _manager(directory)
     try:
         return dict(mngr.restore(step, args=ocp.args.Composite(
             meta=ocp.args.JsonRestore()))["meta"])
     except Exception as e:  # orbax raises many types for truncated or foreign files
-        raise CheckpointError(f"{directory}: cannot read checkpoint {step}: {e}") from None
+        raise CheckpointError(f"{directory}: cannot read checkpoint {step}: "
+                              f"{first_line(e)}") from None
     finally:
         mngr.close()
 
 
+@_orbax_quiet()
 def restore(directory: Path, template) -> tuple[Any, int, dict]:
     """The latest checkpoint in ``directory`` restored into the structure of ``template``
     (a freshly initialised batched state of the same config and batch size)."""
@@ -102,6 +178,7 @@ def restore(directory: Path, template) -> tuple[Any, int, dict]:
     step = latest(directory)
     if step is None:
         raise CheckpointError(f"{directory}: no finished checkpoint found")
+    verify(directory, step)
     mngr = _manager(directory)
     try:
         meta = mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
@@ -114,10 +191,56 @@ def restore(directory: Path, template) -> tuple[Any, int, dict]:
     except CheckpointError:
         raise
     except Exception as e:  # orbax raises many types for truncated or foreign files
-        raise CheckpointError(f"{directory}: cannot restore checkpoint {step}: {e}") from None
+        raise CheckpointError(f"{directory}: cannot restore checkpoint {step}: "
+                              f"{first_line(e)}") from None
     finally:
         mngr.close()
     return out["state"], int(meta["next_chunk"]), meta
+
+
+#: written into a step's folder once orbax has committed it: each file's size and SHA-256.
+#: orbax does not notice every truncated or overwritten file, and where it does, its error
+#: is pages of tensorstore spec and tensorstore prints tracebacks from its callbacks after
+#: it; checked first, a damaged file gets one line naming it. A step without it (older
+#: checkpoints, or a kill between the commit and this file) is left to orbax's checks.
+DIGEST_FILE = "imqelm_digest.json"
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _write_digest(step_dir: Path) -> None:
+    files = sorted(p for p in step_dir.rglob("*")
+                   if p.is_file() and p.name != DIGEST_FILE and not p.name.endswith(".tmp"))
+    write_json(step_dir / DIGEST_FILE, {"sha256": {
+        p.relative_to(step_dir).as_posix(): [p.stat().st_size, _sha256(p)] for p in files}})
+
+
+def verify(directory: Path, step: int) -> None:
+    """Raises CheckpointError naming the first file of step ``step`` that is missing,
+    truncated or changed since it was saved (see :data:`DIGEST_FILE`)."""
+    step_dir = Path(directory) / str(step)
+    path = step_dir / DIGEST_FILE
+    if not path.is_file():
+        return
+    try:
+        want = json.loads(path.read_text())["sha256"]
+        items = [(rel, int(size), str(digest)) for rel, (size, digest) in want.items()]
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        raise CheckpointError(f"{path}: unreadable (truncated or corrupt?)") from None
+    for rel, size, digest in items:
+        p = step_dir / rel
+        if not p.is_file():
+            raise CheckpointError(f"{p}: missing from checkpoint {step}")
+        have = p.stat().st_size
+        if have != size or _sha256(p) != digest:
+            raise CheckpointError(f"{p}: truncated or corrupt ({have} bytes, saved as {size} "
+                                  f"bytes with another SHA-256; checkpoint {step})")
 
 
 def _plain(x):

@@ -96,7 +96,7 @@ class ProtocolConfig:
 @dataclass(frozen=True)
 class Config:
     env: str = "twip"
-    algo: str = "im-q-elm"
+    algo: str = "im-q-discrete"  # with AgentConfig: the discrete-action Q reading
     agent: AgentConfig = field(default_factory=AgentConfig)
     protocol: ProtocolConfig = field(default_factory=ProtocolConfig)
     # overrides of the env's default params, as (name, value) pairs (hashable)
@@ -276,7 +276,7 @@ def algo_names() -> tuple[str, ...]:
 
 
 def for_algo(cfg: Config, algo: str) -> Config:
-    """The same config for another algorithm: ``q-elm`` is IM-Q-ELM with intrinsic
+    """The same config for another algorithm: ``q-discrete`` is IM-Q-ELM with intrinsic
     motivation switched off (the paper's plain-RL ablation), not a second implementation;
     a baseline gets its own default config."""
     from imqelm_jax import algorithms
@@ -286,26 +286,35 @@ def for_algo(cfg: Config, algo: str) -> Config:
 
 
 def _paper() -> Config:
-    """The best reading found within the paper's structure (issue 3, ``docs/learning.md``):
-    the ELM actor-critic ``im-elm-ac`` (8 hidden units per ELM, gamma 0.86, T = 0.01 s,
-    the §4.1 band reward), see ``algorithms.paper_elm_ac``."""
+    """The paper's learner: IM-Q-ELM with both ELMs solved in closed form
+    (:mod:`imqelm_jax.imqelm`, its defaults; ``docs/paper.md``)."""
+    from imqelm_jax import imqelm
+
+    return Config(algo="im-q-elm", agent=imqelm.IMQELMConfig())
+
+
+def _grad_ac() -> Config:
+    """The gradient actor-critic reading ``im-elm-ac-grad`` (Si & Wang's rule on frozen
+    random hidden layers; see ``algorithms.paper_elm_ac``)."""
     from imqelm_jax import algorithms
 
-    return Config(algo="im-elm-ac", agent=algorithms.paper_elm_ac())
+    return Config(algo="im-elm-ac-grad", agent=algorithms.paper_elm_ac())
 
 
-#: name -> a function building the preset (the baselines' configs live in modules that
+#: name -> a function building the preset (the algorithms' configs live in modules that
 #: import this one, so presets are built on demand)
 PRESETS: dict[str, Any] = {
     "paper": _paper,
-    # the Q reading in the paper's structure: 8 hidden units, gamma 0.86, kappa 0.92,
-    # T = 0.01 s, r of §4.1 (AgentConfig's defaults)
+    "grad-ac": _grad_ac,
+    # the discrete-action Q reading in the paper's structure: 8 hidden units, gamma 0.86,
+    # kappa 0.92, T = 0.01 s, r of §4.1 (AgentConfig's defaults)
     "q-reading": Config,
 }
 
 
 def preset(name: str) -> Config:
-    """The named preset (``paper``: the headline; ``q-reading``: the Q reading)."""
+    """The named preset (``paper``: the headline, the closed-form IM-Q-ELM; ``grad-ac``:
+    the gradient actor-critic reading; ``q-reading``: the discrete-action Q reading)."""
     _check_choice("preset", name, tuple(PRESETS))
     return PRESETS[name]()
 
@@ -355,10 +364,33 @@ def to_dict(cfg: Config) -> dict:
     return dataclasses.asdict(cfg)
 
 
+#: names an earlier release gave to learners that now have other names: a results file,
+#: checkpoint or export made before the rename is refused with the new name
+RENAMED = {"im-q-elm": "im-q-discrete", "q-elm": "q-discrete", "im-elm-ac": "im-elm-ac-grad",
+           "elm-ac": "elm-ac-grad"}
+
+
 def from_dict(d: dict) -> Config:
+    """The config ``to_dict`` wrote. Raises ConfigError, naming the new name, for a config
+    of a learner that has since been renamed (:data:`RENAMED`)."""
     from imqelm_jax import algorithms
 
-    cls = algorithms.get(d["algo"]).config_cls
+    algo = d["algo"]
+    if algo not in algorithms.names() and algo in RENAMED:
+        raise ConfigError(f"algorithm {algo!r} was renamed {RENAMED[algo]!r}; this file was "
+                          "written before the rename: re-run it, or read it with a release "
+                          "from before the rename")
+    cls = algorithms.get(algo).config_cls
+    known = {f.name for f in fields(cls)}
+    if not set(d["agent"]) <= known:
+        old = RENAMED.get(algo)
+        if old is not None and set(d["agent"]) <= {
+                f.name for f in fields(algorithms.get(old).config_cls)}:
+            raise ConfigError(f"this file's {algo!r} is the learner now named {old!r} (it "
+                              f"was written before {algo!r} became the closed-form IM-Q-ELM): "
+                              f"re-run it, or read it as {old!r}")
+        raise ConfigError(f"agent config of {algo!r} has unknown fields "
+                          f"{', '.join(sorted(set(d['agent']) - known))}")
     agent = cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d["agent"].items()})
     protocol = ProtocolConfig(**d["protocol"])
     return Config(env=d["env"], algo=d["algo"], agent=agent, protocol=protocol,

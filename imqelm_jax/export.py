@@ -2,11 +2,11 @@
 framework-free, versioned format (``docs/export.md``)::
 
     python -m imqelm_jax.export --from results --out export/
-    python -m imqelm_jax.export --from results --algo im-elm-ac --out export/
-    python -m imqelm_jax.export --from results --algo q-elm --run 3 --out export/ --force
+    python -m imqelm_jax.export --from results --algo im-elm-ac-grad --out export/
+    python -m imqelm_jax.export --from results --algo q-discrete --run 3 --out export/ --force
 
-Two kinds of controller: ``q_elm``, the Q reading's ELMs (``im-q-elm``, ``q-elm``), and
-``actor_critic``, the actor-critic reading's nets (``im-elm-ac``, ``elm-ac``, ``adhdp``;
+Two kinds of controller: ``q_elm``, the Q reading's ELMs (``im-q-discrete``, ``q-discrete``), and
+``actor_critic``, the actor-critic reading's nets (``im-elm-ac-grad``, ``elm-ac-grad``, ``adhdp``;
 ``baselines.adhdp.act_greedy``). The kind follows from the networks in ``runs_<algo>.npz``.
 Writes into ``--out`` (a new folder; an existing one only with ``--force``):
 
@@ -30,13 +30,13 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
 from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
 
+from imqelm_jax import outputs
 from imqelm_jax.numpy_controller import FORMAT, FORMAT_VERSION, OBS_NAMES, OBS_UNITS
 
 #: the per-run arrays every export needs from ``runs_<algo>.npz``
@@ -106,8 +106,9 @@ def load_runs(results_dir, algo: str) -> dict[str, np.ndarray]:
         else:  # neither kind's networks: say what would have been needed for either
             missing = [k for k in RUN_FIELDS if k not in runs] + [
                 f"{' '.join(ELM_ARRAYS)} (IM-Q-ELM) or {' '.join(AC_ARRAYS)} (actor-critic)"]
-            what = ("no networks to export (only im-q-elm, q-elm, im-elm-ac, elm-ac and "
-                    "adhdp runs have them; files from an older benchmarks.sweep lack the "
+            what = ("no networks to export (only im-q-elm, q-elm, random-search, "
+                    "im-q-discrete, q-discrete, im-elm-ac-grad, elm-ac-grad and adhdp runs have "
+                    "them; files from an older benchmarks.sweep lack the "
                     "actor-critic ones)")
         raise ExportError(f"{path}: {what}: missing arrays {', '.join(missing)}")
     n = runs["success"].shape[0] if runs["success"].ndim == 1 else -1
@@ -205,6 +206,14 @@ def _config_env_arrays(results, runs, algo, run, source, agent_fields, names, wh
         raise ExportError(f"{where}: no config for algorithm {algo!r} (configs: "
                           f"{', '.join(results['configs']) or 'none'})")
     agent = cfg["agent"]
+    try:  # a file written before a learner was renamed: refused with the new name
+        from imqelm_jax import config as C
+
+        C.from_dict({**cfg, "algo": cfg.get("algo", algo)})
+    except C.ConfigError as e:
+        raise ExportError(f"{where}: configs.{algo}: {e}") from None
+    except (KeyError, TypeError):
+        pass  # incomplete configs are reported field by field below
     missing = [k for k in agent_fields if k not in agent]
     if missing:
         raise ExportError(f"{where}: configs.{algo}.agent lacks {', '.join(missing)} "
@@ -559,13 +568,9 @@ def write(out_dir, doc: dict, force: bool = False) -> list[Path]:
     }
     written = []
     for name, text in files.items():
-        tmp = out / (name + ".tmp")
-        tmp.write_text(text)
-        os.replace(tmp, out / name)
+        outputs.write_text(out / name, text)
         written.append(out / name)
-    tmp = out / "controller.tmp.npz"
-    np.savez(tmp, **arrays)
-    os.replace(tmp, out / "controller.npz")
+    outputs.savez(out / "controller.npz", **arrays)
     written.append(out / "controller.npz")
     return written
 
@@ -620,6 +625,9 @@ def main(argv=None) -> int:
     except ExportError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except outputs.WriteError as e:  # a full disk: the files written before are whole
+        print(f"error: {e}", file=sys.stderr)
+        return 1
     p = doc["provenance"]
     print(f"exported {p['algorithm']} run {p['run_index']} ({doc['kind']}, "
           f"{'succeeded' if p['succeeded'] else 'unsuccessful'}) to {args.out}: "

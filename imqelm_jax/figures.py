@@ -6,7 +6,8 @@ Reads ``results.json`` and ``runs_<algo>.npz`` (written by ``benchmarks.sweep``)
 each figure as PNG and SVG into ``<out_dir>/figures/``:
 
 The *main* algorithm is the first IM algorithm of :data:`PAIRS` in the sweep (the "paper"
-preset's ``im-elm-ac``, else ``im-q-elm``), *plain* its xi = 0 ablation.
+preset's ``im-q-elm``, else ``im-elm-ac-grad``, else ``im-q-discrete``), *plain* its xi = 0
+ablation.
 
 * ``fig5_states``: the four states over time (s) in a successful trial of the main
   algorithm (if no run succeeded: the longest last trial, said so in the title);
@@ -31,11 +32,15 @@ from pathlib import Path
 
 import numpy as np
 
+from imqelm_jax import outputs
+
 #: (IM, plain) pairs in order of preference for the main figures: the headline reading
 #: first (the "paper" preset's), then the Q reading
-PAIRS = (("im-elm-ac", "elm-ac"), ("im-q-elm", "q-elm"))
-_COLORS = {"im-elm-ac": "C0", "elm-ac": "C1", "im-q-elm": "C2", "q-elm": "C3",
-           "ase-ace": "C4", "adhdp": "C5"}
+PAIRS = (("im-q-elm", "q-elm"), ("im-elm-ac-grad", "elm-ac-grad"),
+         ("im-q-discrete", "q-discrete"))
+_COLORS = {"im-q-elm": "C0", "q-elm": "C1", "im-elm-ac-grad": "C2", "elm-ac-grad": "C3",
+           "im-q-discrete": "C6", "q-discrete": "C7", "ase-ace": "C4", "adhdp": "C5",
+           "random-search": "C8"}
 _STATE_UNITS = (("theta", r"$\theta$", "rad"), ("theta_dot", r"$\dot\theta$", "rad/s"),
                 ("x", "$x$", "m"), ("x_dot", r"$\dot x$", "m/s"))
 
@@ -143,7 +148,7 @@ def _seeds_caption(nseeds: dict, names) -> str:
 def _save(fig, fig_dir: Path, stem: str, written: list[str]) -> None:
     for ext in ("png", "svg"):
         p = fig_dir / f"{stem}.{ext}"
-        fig.savefig(p, dpi=120 if ext == "png" else None, bbox_inches="tight")
+        outputs.savefig(fig, p, dpi=120 if ext == "png" else None, bbox_inches="tight")
         written.append(str(p))
 
 
@@ -351,6 +356,9 @@ def main(argv=None) -> int:
     except FigureError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except outputs.WriteError as e:  # a full disk: the figures written before are whole
+        print(f"error: {e}", file=sys.stderr)
+        return 1
     for p in paths:
         print(p)
     return 0

@@ -109,10 +109,13 @@ def run_params(key: chex.PRNGKey, cfg: Config, params):
     return twip.scaled_params(params, m=f[0], L=f[1], R=f[2], friction=f[3])
 
 
-def init_run(key: chex.PRNGKey, cfg: Config, params=None, hyper=None) -> RunState:
+def init_run(key: chex.PRNGKey, cfg: Config, params=None, hyper=None,
+             agent_lib=None) -> RunState:
     """Run state before the first step: agent drawn from ``key``, first initial state.
     ``hyper`` ({field: scalar}, fields in :data:`TRACEABLE`) overrides agent config fields
-    for this run, as traced values."""
+    for this run, as traced values. ``agent_lib``: the algorithm's module (default: the
+    config's, resolved here; :func:`make_runner` resolves it once and passes it)."""
+    agent_lib = algorithms.get(cfg.algo).module if agent_lib is None else agent_lib
     hyper = {} if hyper is None else {k: jnp.asarray(v, jnp.float32) for k, v in hyper.items()}
     cfg = _run_cfg(cfg, hyper)
     env, default = env_params(cfg)
@@ -123,7 +126,7 @@ def init_run(key: chex.PRNGKey, cfg: Config, params=None, hyper=None) -> RunStat
         key=key,
         env_state=env_state,
         obs=obs,
-        agent=algorithms.get(cfg.algo).module.init(jax.random.fold_in(key, 0), cfg.agent),
+        agent=agent_lib.init(jax.random.fold_in(key, 0), cfg.agent),
         t=jnp.zeros((), jnp.int32),
         trial_t=jnp.zeros((), jnp.int32),
         failures=jnp.zeros((), jnp.int32),
@@ -139,12 +142,12 @@ def init_run(key: chex.PRNGKey, cfg: Config, params=None, hyper=None) -> RunStat
     )
 
 
-def _step(rs: RunState, u: chex.Array, cfg: Config, params):
-    """One agent-environment step of one run (§3.3 steps 2 to 7), masked when done.
-    Returns the new run state and the transition record for the replay buffer."""
+def _step(rs: RunState, u: chex.Array, cfg: Config, params, agent_lib):
+    """One agent-environment step of one run (§3.3 steps 2 to 7), masked when done, with
+    the algorithm ``agent_lib`` (its module). Returns the new run state and the transition
+    record for the replay buffer."""
     env = envs.make(cfg.env)
     a_cfg, p = cfg.agent, cfg.protocol
-    agent_lib = algorithms.get(cfg.algo).module
     active = ~rs.done
     obs = rs.obs
     idx, level = agent_lib.act(rs.agent, obs, u, a_cfg)
@@ -216,13 +219,13 @@ def _step(rs: RunState, u: chex.Array, cfg: Config, params):
     )
 
 
-def _chunk(rs: RunState, chunk_index: chex.Array, cfg: Config, params) -> RunState:
+def _chunk(rs: RunState, chunk_index: chex.Array, cfg: Config, params,
+           agent_lib) -> RunState:
     """Advances one run by ``chunk_steps`` steps: blocks of ``solve_every`` steps, each
     followed by the closed-form solve. Random numbers are drawn once per chunk, as a block,
     from ``fold_in(key, 2, chunk_index)``: one counter-based draw instead of one per step."""
     cfg = _run_cfg(cfg, rs.hyper)
     p, a_cfg = cfg.protocol, cfg.agent
-    agent_lib = algorithms.get(cfg.algo).module
     params = run_params(rs.key, cfg, params)  # once per chunk: the run's own robot
     n_solves = p.chunk_steps // a_cfg.solve_every
     ck = jax.random.fold_in(jax.random.fold_in(rs.key, 2), chunk_index)
@@ -233,7 +236,7 @@ def _chunk(rs: RunState, chunk_index: chex.Array, cfg: Config, params) -> RunSta
         us, sk = xs
 
         def one(rs, u):
-            record, rs = _step(rs, u, cfg, params)
+            record, rs = _step(rs, u, cfg, params, agent_lib)
             return rs, record
 
         rs, records = jax.lax.scan(one, rs, us)
@@ -332,7 +335,9 @@ def make_runner(cfg: Config, params=None, devices=None,
     _, default = env_params(cfg)
     params = default if params is None else params
     devs = _devices(devices)
-    init_jit = jax.jit(jax.vmap(lambda k, h: init_run(k, cfg, params, h)))
+    # the algorithm is resolved here, once, and passed down to every traced function
+    agent_lib = algorithms.get(cfg.algo).module
+    init_jit = jax.jit(jax.vmap(lambda k, h: init_run(k, cfg, params, h, agent_lib)))
 
     def init(keys, hyper=None):
         """``hyper``: {field: (B,) values} of :func:`traceable_fields`, one per run."""
@@ -353,7 +358,7 @@ def make_runner(cfg: Config, params=None, devices=None,
         state = init_jit(keys, hyper)
         return jax.tree.map(lambda x: x[:n], state) if extra else state
 
-    body = jax.vmap(lambda rs, i: _chunk(rs, i, cfg, params), in_axes=(0, None))
+    body = jax.vmap(lambda rs, i: _chunk(rs, i, cfg, params, agent_lib), in_axes=(0, None))
     if len(devs) == 1:
         chunk = jax.jit(body, donate_argnums=0)
         return Runner(init=init, chunk=chunk, cfg=cfg, compiled={}, pad_multiple=pad_multiple)
@@ -461,6 +466,11 @@ def run_batch(
                 if sharding is not None:
                     cur = jax.device_put(cur, sharding)
         cur = runner.compile_for(cur)(cur, jnp.asarray(i, jnp.int32))
+        # every device's shard finished before anything below (merged's slice, the
+        # compaction's take, a caller's reductions) runs a cross-device collective: XLA:CPU
+        # aborts a collective whose devices arrive more than 40 s apart, and a device with
+        # more live runs (or fewer cores) can be that far behind (docs/scaling.md)
+        jax.block_until_ready(cur)
         i += 1
         if on_chunk is not None:
             on_chunk(merged(), i)

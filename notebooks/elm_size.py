@@ -38,8 +38,7 @@ if SIZE == "small":
     HIDDEN = [8, 64]  # one compile per size (~10 s on a loaded 2-core machine)
     N_SEEDS = 4
     OVERRIDES = {"protocol.max_failures": 5, "protocol.success_steps": 300,
-                 "protocol.chunk_steps": 256, "protocol.trace_steps": 64,
-                 "agent.replay_size": 256}
+                 "protocol.chunk_steps": 256, "protocol.trace_steps": 64}
 else:
     N_SEEDS = 256
     OVERRIDES = {}  # the paper preset and protocol: 15000 steps, 200 falls
@@ -55,7 +54,7 @@ from benchmarks.sweep import run_algo
 from imqelm_jax import config as C
 from imqelm_jax import stats
 
-base = C.with_overrides(C.for_algo(C.preset("paper"), "im-q-elm"), OVERRIDES)
+base = C.with_overrides(C.preset("paper"), OVERRIDES)
 p = base.protocol
 print(f"size {SIZE}: hidden units {HIDDEN}, {N_SEEDS} seeds each, "
       f"success = {p.success_steps} steps, budget = {p.max_failures} falls")

@@ -36,18 +36,17 @@ SEED = 0  # base PRNG seed; run i uses fold_in(SEED, i) in every setting
 if SIZE == "small":
     N_SEEDS = 4
     OVERRIDES = {"protocol.max_failures": 5, "protocol.success_steps": 300,
-                 "protocol.chunk_steps": 256, "protocol.trace_steps": 64,
-                 "agent.replay_size": 256}
-    LAMS = [1.0]  # 3 settings in all: one compile each (~10 s on a loaded 2-core machine)
-    XIS = [0.1, 0.3]
+                 "protocol.chunk_steps": 256, "protocol.trace_steps": 64}
+    LAMS = [4.0]  # 3 settings in all: one compile each (~10 s on a loaded 2-core machine)
+    XIS = [2.0, 0.5]
     ETAS = [1.0, 2.0]
 else:
     N_SEEDS = 256
     OVERRIDES = {}  # the paper preset and protocol: 15000 steps, 200 falls
-    LAMS = [0.5, 1.0, 2.0]
-    XIS = [0.0, 0.1, 0.3]
+    LAMS = [1.0, 4.0, 16.0]
+    XIS = [0.0, 0.5, 2.0]
     ETAS = [0.5, 1.0, 2.0]
-LAM0, XI0, ETA0 = 1.0, 0.1, 1.0  # the preset's values; the η line is taken at (LAM0, XI0)
+LAM0, XI0, ETA0 = 4.0, 2.0, 1.0  # the preset's values; the η line is taken at (LAM0, XI0)
 PROGRESS = SIZE != "small"
 
 # %%
@@ -59,7 +58,7 @@ import numpy as np
 from benchmarks.sweep import run_algo
 from imqelm_jax import config as C
 
-base = C.with_overrides(C.for_algo(C.preset("paper"), "im-q-elm"), OVERRIDES)
+base = C.with_overrides(C.preset("paper"), OVERRIDES)
 settings = sorted({(lam, xi, ETA0) for lam in LAMS for xi in XIS}
                   | {(LAM0, XI0, eta) for eta in ETAS})
 p = base.protocol

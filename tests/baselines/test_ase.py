@@ -120,7 +120,7 @@ def test_registered_and_validated():
     with pytest.raises(ConfigError, match="agent.solve_every"):
         validate(Config(env="cartpole", algo="ase-ace", agent=ASEConfig(solve_every=0)))
     with pytest.raises(ConfigError, match="IM|AgentConfig|ASEConfig"):
-        validate(Config(env="cartpole", algo="im-q-elm", agent=ASEConfig()))
+        validate(Config(env="cartpole", algo="im-q-discrete", agent=ASEConfig()))
 
 
 def _runner(max_failures, success_steps=15000, max_steps=400_000):

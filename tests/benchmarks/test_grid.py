@@ -31,10 +31,10 @@ def _one_chunk(cfg, keys, hyper=None):
 
 
 @pytest.mark.parametrize("algo,field,values", [
-    ("im-elm-ac", "xi", (0.0, 0.7)),
-    ("im-elm-ac", "lam", (0.5, 3.0)),
-    ("im-q-elm", "gamma", (0.8, 0.95)),
-    ("im-q-elm", "kappa", (0.5, 0.92)),
+    ("im-elm-ac-grad", "xi", (0.0, 0.7)),
+    ("im-elm-ac-grad", "lam", (0.5, 3.0)),
+    ("im-q-discrete", "gamma", (0.8, 0.95)),
+    ("im-q-discrete", "kappa", (0.5, 0.92)),
 ])
 def test_traced_value_equals_static_value(algo, field, values):
     cfg = _cfg(algo)
@@ -61,13 +61,13 @@ def test_traced_value_equals_static_value(algo, field, values):
 
 
 def test_untraceable_field_is_refused():
-    runner = protocol.make_runner(_cfg("im-elm-ac"), devices=1)
+    runner = protocol.make_runner(_cfg("im-elm-ac-grad"), devices=1)
     with pytest.raises(ValueError, match="n_hidden"):
         runner.init(jnp.zeros((1, 2), jnp.uint32), {"n_hidden": np.ones(1)})
 
 
 def test_split_axes_traces_arithmetic_fields_only():
-    cfg = _cfg("im-elm-ac")
+    cfg = _cfg("im-elm-ac-grad")
     traced, static = grid.split_axes({"agent.xi": [0.0], "agent.n_hidden": [8]}, cfg)
     assert list(traced) == ["agent.xi"] and list(static) == ["agent.n_hidden"]
 

@@ -6,7 +6,7 @@ import pytest
 from benchmarks import sweep
 from imqelm_jax import checkpoint
 
-SMALL = ["--seeds", "4", "--algos", "im-q-elm,q-elm", "--set", "protocol.max_failures=40",
+SMALL = ["--seeds", "4", "--algos", "im-q-discrete,q-discrete", "--set", "protocol.max_failures=40",
          "--set", "protocol.success_steps=300",
          "--set", "protocol.chunk_steps=256", "--set", "agent.replay_size=256", "--quiet",
          "--no-figures", "--checkpoint-every", "1"]
@@ -23,11 +23,11 @@ def test_interrupted_sweep_resumes_to_identical_results(tmp_path, monkeypatch):
     part = tmp_path / "part"
     monkeypatch.setattr(sweep, "_STOP_AFTER", 2)  # killed after 2 chunks of the first algo
     assert sweep.main(SMALL + ["--out", str(part)]) == 3
-    assert checkpoint.latest(part / "checkpoints" / "im-q-elm") == 2
+    assert checkpoint.latest(part / "checkpoints" / "im-q-discrete") == 2
     monkeypatch.setattr(sweep, "_STOP_AFTER", None)
     assert sweep.main(SMALL + ["--resume", str(part)]) == 0
     a, b = _per_run(whole), _per_run(part)
-    assert set(a) == set(b) == {"im-q-elm", "q-elm"}
+    assert set(a) == set(b) == {"im-q-discrete", "q-discrete"}
     for algo in a:
         for k in ("success", "failures", "steps", "trial_lengths"):
             np.testing.assert_array_equal(np.asarray(a[algo][k]), np.asarray(b[algo][k]))

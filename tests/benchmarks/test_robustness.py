@@ -8,7 +8,7 @@ from benchmarks import robustness
 
 # training small enough for a test: 3 runs of the ELM actor-critic to a 100-step success
 # (all 3 succeed at these seeds, so the evaluation path runs)
-TRAIN = ["--seeds", "3", "--algos", "elm-ac", "--set", "protocol.success_steps=100",
+TRAIN = ["--seeds", "3", "--algos", "elm-ac-grad", "--set", "protocol.success_steps=100",
          "--set", "protocol.max_failures=60", "--set", "protocol.chunk_steps=256"]
 EVAL = ["--trials", "2", "--param-levels", "0.3", "--noise-levels", "0.01",
         "--push-levels", "0.05,0.5", "--push-interval", "50", "--quiet"]
@@ -18,7 +18,7 @@ def test_end_to_end_train_then_evaluate_then_reevaluate_from_the_folder(tmp_path
     out = tmp_path / "rob"
     assert robustness.main(TRAIN + EVAL + ["--out", str(out)]) == 0
     doc = json.loads((out / "robustness.json").read_text())
-    r = doc["algorithms"]["elm-ac"]
+    r = doc["algorithms"]["elm-ac-grad"]
     assert r["n_runs"] == 3 and r["n_evaluated"] == r["n_trained_successes"] > 0
     assert doc["spec"]["steps"] == 100  # the protocol's success length
     labels = [c["label"] for c in doc["conditions"]]
@@ -29,14 +29,14 @@ def test_end_to_end_train_then_evaluate_then_reevaluate_from_the_folder(tmp_path
     assert len(r["per_controller_balanced"]) == r["n_evaluated"]
     table = (out / "robustness.txt").read_text()
     assert "nominal" in table and "push 0.5 N s" in table and "Wilson" in table
-    assert "elm-ac" in capsys.readouterr().out
+    assert "elm-ac-grad" in capsys.readouterr().out
     assert (out / "figures" / "robustness.png").is_file()
     assert (out / "figures" / "robustness.svg").is_file()
     # the training was kept as a sweep-style folder: --from re-evaluates, same numbers
     again = tmp_path / "again"
     assert robustness.main(["--from", str(out)] + EVAL + ["--out", str(again)]) == 0
     doc2 = json.loads((again / "robustness.json").read_text())
-    r2 = doc2["algorithms"]["elm-ac"]
+    r2 = doc2["algorithms"]["elm-ac-grad"]
     assert r2["run_indices"] == r["run_indices"]
     assert r2["per_controller_balanced"] == r["per_controller_balanced"]
 
@@ -95,14 +95,14 @@ def test_a_checkpoint_of_an_older_format_is_refused_by_name(tmp_path, monkeypatc
     from imqelm_jax import checkpoint, protocol
     from imqelm_jax import config as C
 
-    cfg = C.for_algo(C.preset("paper"), "elm-ac")
+    cfg = C.for_algo(C.preset("paper"), "elm-ac-grad")
     keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(3), i))(jnp.arange(2))
     state = jax.vmap(lambda k: protocol.init_run(k, cfg))(keys)
     old = {k: v for k, v in state._asdict().items() if k != "hyper"}
     monkeypatch.setattr(checkpoint, "VERSION", 1)
-    checkpoint.save(tmp_path / "checkpoints" / "elm-ac", old, robustness.FINISHED, {})
+    checkpoint.save(tmp_path / "checkpoints" / "elm-ac-grad", old, robustness.FINISHED, {})
     monkeypatch.undo()
     (tmp_path / "results.json").write_text(json.dumps(
-        {"n_runs": 2, "seed": 3, "configs": {"elm-ac": C.to_dict(cfg)}}))
+        {"n_runs": 2, "seed": 3, "configs": {"elm-ac-grad": C.to_dict(cfg)}}))
     with pytest.raises(robustness.UsageError, match="v2 checkpoint"):
         robustness.load_sweep(tmp_path, None, lambda m: None)

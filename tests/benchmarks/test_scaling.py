@@ -45,12 +45,12 @@ def test_analyse_rates_against_64_seeds_and_memory_check():
 
 
 def test_config_makes_every_run_take_exactly_the_steps():
-    cfg = scaling.scaling_config("im-elm-ac", 1024)
+    cfg = scaling.scaling_config("im-elm-ac-grad", 1024)
     p = cfg.protocol
     assert (p.max_steps, p.max_failures) == (1024, 1024) and p.success_steps > 1024
     assert p.chunk_steps == 1024
     # longer than the preset's chunk: the largest multiple of solve_every dividing the steps
-    assert scaling.scaling_config("im-elm-ac", 64 * 99).protocol.chunk_steps == 64 * 33
+    assert scaling.scaling_config("im-elm-ac-grad", 64 * 99).protocol.chunk_steps == 64 * 33
 
 
 @pytest.mark.parametrize("args,option", [
@@ -74,7 +74,7 @@ def test_out_that_is_a_file_exits_2(tmp_path, capsys):
 
 
 def test_tiny_sizes_write_table_json_and_figure(tmp_path, capsys):
-    # ase-ace compiles in seconds; the default im-elm-ac takes ~15 s per size on 2 cores
+    # ase-ace compiles in seconds; the default im-elm-ac-grad takes ~15 s per size on 2 cores
     out = tmp_path / "scaling"
     assert scaling.main(["--sizes", "2,8", "--steps", "128", "--algo", "ase-ace",
                          "--out", str(out)]) == 0
@@ -120,5 +120,5 @@ def test_fig_and_json_options_place_the_files(tmp_path, monkeypatch):
 
 def test_a_child_that_fails_gives_an_error_row():
     # --one 0 makes the child exit 2 at once: the parent records the size as failed
-    row = scaling.run_child(0, "im-elm-ac", 1024, 0)
+    row = scaling.run_child(0, "im-elm-ac-grad", 1024, 0)
     assert row["seeds"] == 0 and "exit status 2" in row["error"]

@@ -21,7 +21,7 @@ import numpy as np
 from imqelm_jax import checkpoint
 
 ROOT = Path(__file__).resolve().parents[2]
-ALGO = "im-q-elm"
+ALGO = "im-q-discrete"
 # about 16 chunks of 128 steps per run (60 falls), a checkpoint after each: the kill lands
 # well before the end, and the whole test stays under a minute on 2 busy cores.
 # --devices 1: results are bit-identical only on the same device layout (test_sharding.py)

@@ -10,7 +10,7 @@ from imqelm_jax import config as C
 def test_every_variant_is_a_valid_config_of_its_reading(name):
     _, overrides, env_over = study.VARIANTS[name]
     im, plain = study.pair_of(name)
-    base = C.preset("paper" if name in study.ALGO_PAIRS else "q-reading")
+    base = study.base_config(name)
     for algo in (im, plain):
         cfg = C.validate(C.with_overrides(C.for_algo(base, algo), overrides))
         for key, value in overrides.items():
@@ -26,23 +26,29 @@ def test_every_variant_is_a_valid_config_of_its_reading(name):
 def test_variants_taken_from_a_default_sweep_have_no_overrides():
     for name in study.FROM_SWEEP:
         assert study.VARIANTS[name][1] == {} and study.VARIANTS[name][2] == {}
-    assert study.pair_of("paper") == ("im-elm-ac", "elm-ac")
-    assert study.pair_of("q-reading") == ("im-q-elm", "q-elm")
+    assert study.pair_of("paper") == ("im-q-elm", "q-elm")
+    assert study.pair_of("grad-ac") == ("im-elm-ac-grad", "elm-ac-grad")
+    assert study.pair_of("q-reading") == ("im-q-discrete", "q-discrete")
+    assert set(study.VARIANT_PRESET) == set(study.VARIANTS)
 
 
 def test_controls_do_not_learn():
     for name in ("control-no-learning", "control-random-search", "control-one-draw"):
-        cfg = C.with_overrides(C.preset("paper"), study.VARIANTS[name][1])
-        assert (cfg.agent.lr_initial, cfg.agent.lr_final) == (0.0, 0.0)
+        cfg = C.with_overrides(study.base_config(name), study.VARIANTS[name][1])
+        assert cfg.algo == "im-q-elm" and cfg.agent.learn is False
     one = C.with_overrides(C.preset("paper"), study.VARIANTS["control-one-draw"][1])
     assert not one.agent.reinit_when_stuck
+    for name in ("elm-ac-control-no-learning", "elm-ac-control-random-search",
+                 "elm-ac-control-one-draw"):
+        cfg = C.with_overrides(study.base_config(name), study.VARIANTS[name][1])
+        assert (cfg.agent.lr_initial, cfg.agent.lr_final) == (0.0, 0.0)
 
 
 def test_markdown_row_per_variant():
     fake = {"n_runs": 4, "success_rate": 0.5, "failures_median": 3.0,
             "failures_median_ci95": [1.0, 5.0], "balance_time_s_median": 0.1,
             "mean_trial_length": 42.0}
-    r = {"description": "d", "algorithms": {"im-q-elm": fake, "q-elm": fake},
+    r = {"description": "d", "algorithms": {"im": fake, "plain": fake},
          "im_minus_plain": {"success_rate_diff": 0.0, "success_rate_diff_ci95": [-0.1, 0.1]}}
     md = study.markdown({"paper": r, "q-reading": {**r, "description": "q"}}, 4, "twip")
     assert md.count("\n| paper |") == 1 and md.count("\n| q-reading |") == 1

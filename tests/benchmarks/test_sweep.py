@@ -6,7 +6,7 @@ import pytest
 
 from benchmarks import sweep
 
-SMALL = ["--seeds", "3", "--algos", "im-q-elm,q-elm", "--set", "protocol.max_failures=3",
+SMALL = ["--seeds", "3", "--algos", "im-q-discrete,q-discrete", "--set", "protocol.max_failures=3",
          "--set", "protocol.success_steps=200",
          "--set", "protocol.chunk_steps=256", "--set", "agent.replay_size=256", "--quiet"]
 
@@ -15,17 +15,17 @@ def test_sweep_writes_results_json(tmp_path, capsys):
     assert sweep.main(SMALL + ["--out", str(tmp_path)]) == 0
     doc = json.loads((tmp_path / "results.json").read_text())
     algos = doc["algorithms"]
-    assert set(algos) == {"im-q-elm", "q-elm"}
+    assert set(algos) == {"im-q-discrete", "q-discrete"}
     for r in algos.values():
         for key in ("success_rate", "failures_median", "failures_mean", "balance_time_s_median",
                     "n_runs", "wall_s", "agent_steps_per_s", "per_run"):
             assert key in r
         assert r["n_runs"] == 3 and 0 <= r["success_rate"] <= 1
         assert len(r["per_run"]["trial_lengths"]) == 3
-    assert doc["configs"]["q-elm"]["agent"]["intrinsic"] is False
-    assert "im-q-elm minus q-elm" in doc["comparisons"]
+    assert doc["configs"]["q-discrete"]["agent"]["intrinsic"] is False
+    assert "im-q-discrete minus q-discrete" in doc["comparisons"]
     out = capsys.readouterr().out
-    assert "paper: IM-Q-ELM" in out and "im-q-elm" in out
+    assert "paper: IM-Q-ELM" in out and "im-q-discrete" in out
 
 
 @pytest.mark.parametrize("args,message", [
@@ -47,13 +47,13 @@ def test_bad_input_exits_2_without_traceback(args, message, tmp_path):
 
 
 def _fresh_sweep(tmp_path, env, *extra):
-    args = ["--seeds", "64", "--algos", "elm-ac", "--set", "protocol.max_failures=4",
+    args = ["--seeds", "64", "--algos", "elm-ac-grad", "--set", "protocol.max_failures=4",
             "--set", "protocol.success_steps=300", "--set", "protocol.chunk_steps=256",
             "--quiet", "--no-figures", "--out", str(tmp_path), *extra]
     p = subprocess.run([sys.executable, "-m", "benchmarks.sweep", *args], env=env,
                        capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stderr[-3000:]
-    return json.loads((tmp_path / "results.json").read_text())["algorithms"]["elm-ac"]
+    return json.loads((tmp_path / "results.json").read_text())["algorithms"]["elm-ac-grad"]
 
 
 def test_default_sweep_uses_one_host_device_per_core_and_changes_no_result(tmp_path,

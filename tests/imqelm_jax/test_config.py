@@ -28,29 +28,45 @@ def test_bad_env_and_algo():
 
 
 def test_ablation_is_the_same_agent_with_im_off():
-    a = C.for_algo(C.preset("paper"), "im-q-elm")
-    b = C.for_algo(C.preset("paper"), "q-elm")
+    a = C.for_algo(C.preset("paper"), "im-q-discrete")
+    b = C.for_algo(C.preset("paper"), "q-discrete")
     assert a.agent.effective_xi > 0 and b.agent.effective_xi == 0
     assert replace(a.agent, intrinsic=False) == b.agent
 
 
 def test_paper_preset_values():
-    paper = C.preset("paper")  # the headline: the ELM actor-critic reading
-    a = paper.agent
-    assert paper.algo == "im-elm-ac"
-    assert (a.gamma, a.n_hidden, a.reward, a.freeze_hidden) == (0.86, 8, "band", True)
+    paper = C.preset("paper")  # the headline: the closed-form IM-Q-ELM
+    assert paper.algo == "im-q-elm"
+    assert (paper.agent.gamma, paper.agent.kappa, paper.agent.n_hidden) == (0.86, 0.92, 8)
     C.validate(paper)
+    grad = C.preset("grad-ac")  # the gradient actor-critic reading
+    a = grad.agent
+    assert grad.algo == "im-elm-ac-grad"
+    assert (a.gamma, a.n_hidden, a.reward, a.freeze_hidden) == (0.86, 8, "band", True)
+    C.validate(grad)
     q = C.preset("q-reading").agent
     assert (q.gamma, q.kappa, q.n_hidden) == (0.86, 0.92, 8)
     C.validate(C.preset("q-reading"))
     # each algorithm of the sweep gets its reading's config from the one preset
-    assert C.for_algo(paper, "im-q-elm").agent == replace(q, intrinsic=True)
-    assert C.for_algo(paper, "elm-ac").agent == replace(a, intrinsic=False)
+    assert C.for_algo(paper, "im-q-discrete").agent == replace(q, intrinsic=True)
+    assert C.for_algo(paper, "elm-ac-grad").agent == replace(a, intrinsic=False)
+    assert C.for_algo(paper, "q-elm").agent == replace(paper.agent, intrinsic=False)
     # the baselines start from their own published defaults, not from the preset
     from imqelm_jax.baselines import adhdp, ase
 
     assert C.for_algo(paper, "adhdp").agent == adhdp.ADHDPConfig()
     assert C.for_algo(paper, "ase-ace").agent == ase.ASEConfig()
+
+
+def test_renamed_learners_are_refused_with_their_new_name():
+    old_q = C.to_dict(C.for_algo(C.preset("paper"), "im-q-discrete"))
+    with pytest.raises(C.ConfigError, match="now named 'im-q-discrete'"):
+        C.from_dict({**old_q, "algo": "im-q-elm"})
+    old_ac = C.to_dict(C.for_algo(C.preset("paper"), "im-elm-ac-grad"))
+    with pytest.raises(C.ConfigError, match="renamed 'im-elm-ac-grad'"):
+        C.from_dict({**old_ac, "algo": "im-elm-ac"})
+    paper = C.preset("paper")
+    assert C.from_dict(C.to_dict(paper)) == paper
 
 
 def test_overrides_and_round_trip():

@@ -1,4 +1,4 @@
-"""The actor-critic reading of IM-Q-ELM (algorithms im-elm-ac / elm-ac)."""
+"""The actor-critic reading of IM-Q-ELM (algorithms im-elm-ac-grad / elm-ac-grad)."""
 
 from dataclasses import replace
 
@@ -16,7 +16,7 @@ def _cfg(algo, **proto):
 
 
 def test_reading_stays_within_the_paper_structure():
-    im, plain = _cfg("im-elm-ac").agent, _cfg("elm-ac").agent
+    im, plain = _cfg("im-elm-ac-grad").agent, _cfg("elm-ac-grad").agent
     for a in (im, plain):
         assert (a.n_hidden, a.gamma, a.reward, a.freeze_hidden) == (8, 0.86, "band", True)
     assert im.intrinsic and im.xi > 0 and not plain.intrinsic
@@ -24,7 +24,7 @@ def test_reading_stays_within_the_paper_structure():
 
 
 def test_hidden_layers_stay_fixed_and_output_weights_learn():
-    cfg = _cfg("im-elm-ac", max_failures=3, success_steps=500)
+    cfg = _cfg("im-elm-ac-grad", max_failures=3, success_steps=500)
     # without the preset's re-draw when learning stalls (which replaces the hidden layers)
     cfg = replace(cfg, agent=replace(cfg.agent, reinit_when_stuck=False))
     runner = P.make_runner(cfg)
@@ -44,7 +44,7 @@ def test_hidden_layers_stay_fixed_and_output_weights_learn():
 
 
 def test_learning_regression():
-    cfg = _cfg("elm-ac", max_failures=25, success_steps=3000, max_steps=200_000)
+    cfg = _cfg("elm-ac-grad", max_failures=25, success_steps=3000, max_steps=200_000)
     base = jax.random.PRNGKey(3)
     keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(8))
     s = P.summarize_runs(P.run_batch(P.make_runner(cfg), keys), cfg, 0.01)
@@ -58,7 +58,7 @@ def test_learning_regression():
 def test_stalled_runs_redraw_their_elms():
     # the preset re-draws both ELMs when the last stuck_history trials lie within
     # stuck_diff steps: with a huge stuck_diff every fall after the first few re-draws
-    cfg = _cfg("im-elm-ac", max_failures=8, success_steps=10_000)
+    cfg = _cfg("im-elm-ac-grad", max_failures=8, success_steps=10_000)
     assert cfg.agent.reinit_when_stuck
     cfg = replace(cfg, agent=replace(cfg.agent, stuck_diff=1_000_000))
     runner = P.make_runner(cfg)

@@ -24,15 +24,15 @@ ROOT = Path(__file__).resolve().parents[2]
 
 @pytest.fixture(scope="module")
 def sweep_dir(tmp_path_factory):
-    """A real (tiny) sweep of im-q-elm: 3 seeds, success at 80 steps, up to 30 falls."""
+    """A real (tiny) sweep of im-q-discrete: 3 seeds, success at 80 steps, up to 30 falls."""
     from benchmarks import sweep
 
     out = tmp_path_factory.mktemp("sweep")
-    rc = sweep.main(["--algos", "im-q-elm", "--seeds", "3", "--quiet", "--out", str(out),
+    rc = sweep.main(["--algos", "im-q-discrete", "--seeds", "3", "--quiet", "--out", str(out),
                      "--set", "protocol.success_steps=80", "--set", "protocol.max_failures=30",
                      "--set", "protocol.chunk_steps=256", "--set", "agent.replay_size=256"])
     assert rc == 0
-    with np.load(out / "runs_im-q-elm.npz") as d:
+    with np.load(out / "runs_im-q-discrete.npz") as d:
         assert d["success"].any(), "the fixture sweep needs a successful run"
     return out
 
@@ -40,14 +40,14 @@ def sweep_dir(tmp_path_factory):
 @pytest.fixture(scope="module")
 def exported(sweep_dir, tmp_path_factory):
     out = tmp_path_factory.mktemp("exp") / "ctl"
-    assert X.main(["--from", str(sweep_dir), "--algo", "im-q-elm", "--out", str(out)]) == 0
+    assert X.main(["--from", str(sweep_dir), "--algo", "im-q-discrete", "--out", str(out)]) == 0
     return out
 
 
 def _jax_policy(sweep_dir, run):
     doc = json.loads((sweep_dir / "results.json").read_text())
-    cfg = C.from_dict(doc["configs"]["im-q-elm"])
-    with np.load(sweep_dir / "runs_im-q-elm.npz") as d:
+    cfg = C.from_dict(doc["configs"]["im-q-discrete"])
+    with np.load(sweep_dir / "runs_im-q-discrete.npz") as d:
         q = elm.ELM(*(jnp.asarray(d[f"q_{f}"][run]) for f in ("w", "b", "beta")))
         a = elm.ELM(*(jnp.asarray(d[f"actor_{f}"][run]) for f in ("w", "b", "beta")))
     st = agent.init(jax.random.PRNGKey(0), cfg.agent)._replace(q=q, actor=a)
@@ -100,12 +100,12 @@ def test_files_and_format(exported, sweep_dir):
     assert [o["name"] for o in doc["obs"]] == ["theta", "theta_dot", "x", "x_dot"]
     assert [o["unit"] for o in doc["obs"]] == ["rad", "rad/s", "m", "m/s"]
     p = doc["provenance"]
-    with np.load(sweep_dir / "runs_im-q-elm.npz") as d:
+    with np.load(sweep_dir / "runs_im-q-discrete.npz") as d:
         first = int(np.flatnonzero(d["success"])[0])
         assert p["run_index"] == first and p["succeeded"] is True  # default: first success
         np.testing.assert_array_equal(np.asarray(doc["q"]["beta"], np.float32),
                                       d["q_beta"][first])
-    assert p["algorithm"] == "im-q-elm" and p["seed"] == 0
+    assert p["algorithm"] == "im-q-discrete" and p["seed"] == 0
     assert doc["max_force_N"] == 2.0 and doc["env"]["dt"] == 0.01
     assert doc["policy"] == "q_greedy" and doc["q_head"] == "value_force"
     with np.load(exported / "controller.npz") as z:
@@ -293,18 +293,18 @@ def test_error_missing_and_foreign(sweep_dir, tmp_path, capsys):
     assert "not a benchmarks.sweep results file" in err
 
     shutil.copy(sweep_dir / "results.json", trunc / "results.json")
-    npz = trunc / "runs_im-q-elm.npz"
+    npz = trunc / "runs_im-q-discrete.npz"
     data = npz.read_bytes()
     npz.write_bytes(data[: len(data) // 2])
     err = _err(capsys, ["--from", str(trunc), "--out", out])
-    assert "runs_im-q-elm.npz" in err and "not a readable .npz" in err
+    assert "runs_im-q-discrete.npz" in err and "not a readable .npz" in err
 
     np.savez(npz, something=np.zeros(3))
     err = _err(capsys, ["--from", str(trunc), "--out", out])
-    assert "runs_im-q-elm.npz" in err and "missing arrays" in err
+    assert "runs_im-q-discrete.npz" in err and "missing arrays" in err
 
-    err = _err(capsys, ["--from", str(sweep_dir), "--algo", "q-elm", "--out", out])
-    assert "runs_q-elm.npz: missing" in err
+    err = _err(capsys, ["--from", str(sweep_dir), "--algo", "q-discrete", "--out", out])
+    assert "runs_q-discrete.npz: missing" in err
     assert not Path(out).exists()
 
 
@@ -326,10 +326,10 @@ def test_force_overwrites(sweep_dir, tmp_path):
 def test_unsuccessful_run_refused(sweep_dir, tmp_path, capsys):
     src = tmp_path / "fail"
     shutil.copytree(sweep_dir, src)
-    with np.load(src / "runs_im-q-elm.npz") as d:
+    with np.load(src / "runs_im-q-discrete.npz") as d:
         arrays = {k: d[k] for k in d.files}
     arrays["success"] = np.zeros_like(arrays["success"])
-    np.savez(src / "runs_im-q-elm.npz", **arrays)
+    np.savez(src / "runs_im-q-discrete.npz", **arrays)
     out = str(tmp_path / "o")
     err = _err(capsys, ["--from", str(src), "--out", out])
     assert "none succeeded" in err and "--allow-unsuccessful" in err

@@ -1,6 +1,6 @@
-"""Controller export of the actor-critic reading (kind ``actor_critic``: im-elm-ac, elm-ac,
-adhdp): ``benchmarks.sweep.save_runs`` keeps the nets, ``imqelm_jax.export`` writes them,
-and the NumPy evaluator and the C header take the actions of ``adhdp.act_greedy``."""
+"""Controller export of the actor-critic reading (kind ``actor_critic``: im-elm-ac-grad,
+elm-ac-grad, adhdp): ``benchmarks.sweep.save_runs`` keeps the nets, ``imqelm_jax.export``
+writes them, and the NumPy evaluator and the C header take the actions of ``adhdp.act_greedy``."""
 
 from __future__ import annotations
 
@@ -22,12 +22,12 @@ from imqelm_jax import numpy_controller as nc
 from imqelm_jax.baselines import adhdp
 
 ROOT = Path(__file__).resolve().parents[2]
-ALGO = "im-elm-ac"
+ALGO = "im-elm-ac-grad"
 
 
 @pytest.fixture(scope="module")
 def sweep_dir(tmp_path_factory):
-    """A real (tiny) sweep of im-elm-ac: 4 seeds, success at 200 steps, up to 30 falls.
+    """A real (tiny) sweep of im-elm-ac-grad: 4 seeds, success at 200 steps, up to 30 falls.
     The first preset's settings (xi 0.5, lam 1, one random ELM per run) leave some runs
     unsuccessful, which the refusal tests need; the "paper" preset balances them all."""
     from benchmarks import sweep
@@ -349,16 +349,16 @@ def test_default_algo_is_first_with_a_successful_exportable_run(sweep_dir, tmp_p
     src = tmp_path / "mixed"
     shutil.copytree(sweep_dir, src)
     doc = json.loads((src / "results.json").read_text())
-    doc["algorithms"] = {"ase-ace": {}, "q-elm": {}, **doc["algorithms"], "elm-ac": {}}
+    doc["algorithms"] = {"ase-ace": {}, "q-discrete": {}, **doc["algorithms"], "elm-ac-grad": {}}
     (src / "results.json").write_text(json.dumps(doc))
     np.savez(src / "runs_ase-ace.npz", success=np.ones(2, bool), failures=np.zeros(2),
              steps=np.ones(2))
     z = np.zeros((2,), np.float32)
-    np.savez(src / "runs_q-elm.npz", success=np.zeros(2, bool), failures=z, steps=z,
+    np.savez(src / "runs_q-discrete.npz", success=np.zeros(2, bool), failures=z, steps=z,
              q_w=np.zeros((2, 5, 8)), q_b=np.zeros((2, 8)), q_beta=np.zeros((2, 9, 2)),
              actor_w=np.zeros((2, 4, 8)), actor_b=np.zeros((2, 8)),
              actor_beta=np.zeros((2, 9, 1)))
-    shutil.copy(src / f"runs_{ALGO}.npz", src / "runs_elm-ac.npz")
+    shutil.copy(src / f"runs_{ALGO}.npz", src / "runs_elm-ac-grad.npz")
     assert X.default_algo(src, X.load_results(src)) == (ALGO, ["ase-ace"])
     assert X.main(["--from", str(src), "--out", str(tmp_path / "o")]) == 0
     got = json.loads((tmp_path / "o" / "controller.json").read_text())

@@ -1,0 +1,451 @@
+"""IM-Q-ELM, the paper's learner: Q-learning whose two extreme learning machines are
+solved in closed form, for one unbatched run (the protocol batches it).
+
+* S: the scaled observation ``x = [theta, theta_dot, x, x_dot] / obs_scale``.
+* The action ELM Net(4, n, 1): ``u(s) = h_a(x) . beta_a``, fixed random hidden layer
+  ``h_a``; its output, plus exploration noise while learning, rounded to the nearest level
+  of the action set A (``force_levels``, fractions of the robot's maximum force), is the
+  force. ``force_levels = (-1, 1)`` is bang-bang; a fine grid is a continuous force.
+* The evaluation ELM Net(5, n, 2): hidden features ``h_q(x, a)`` of the state and the
+  force level, two outputs V and F, ``Q(s, a) = V(s, a) + a F(s, a)``: V the evaluation
+  (eqs. 2, 9), F the evaluation's sensitivity to the driving force, so that the greedy
+  direction of eq. 8 is readable from F.
+* Intrinsic reward (eqs. 1, 6): ``H = (1 - e^(-lam V)) / (1 + e^(-lam V))`` on the
+  evaluation ``V(t) = max_a Q(s_{t+1}, a)`` of the state reached, ``R = xi H + eta r``.
+* Evaluation ELM (eqs. 4, 5, 7): its output weights are the ridge-regularised
+  least-squares fit of ``Q(s_t, a_t)`` to the eq. 7 targets
+  ``Q + kappa [R + gamma max_a' Q(s_{t+1}, a') - Q]`` over the samples seen, old samples
+  down-weighted by the forgetting factor ``critic_forgetting`` (the targets move), computed
+  by its exact recursive form (OS-ELM / recursive least squares, :func:`elm.rls_update_one`),
+  one rank-one update a step: no gradient, no inner loop.
+* Action ELM: its output weights are the same kind of fit of ``u(s_t)`` to the improved
+  action read off the evaluation ELM, ``a*(s_t) = argmax_a Q(s_t, a)`` over the candidate
+  forces A (eq. 8), with its own forgetting factor.
+* Stalled learning: both ELMs re-drawn (new random hidden layers, output weights back to
+  their prior) when the last ``stuck_history`` trials all lasted about as long
+  (``stuck_diff``), the ELM reading of §4.1's "weight value and threshold value were reset".
+
+Batch (Moore-Penrose) and recursive forms give the same weights
+(``tests/imqelm_jax/test_imqelm.py``); :func:`window_solve` is the batch form.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import chex
+import jax
+import jax.numpy as jnp
+
+from imqelm_jax import elm, motivation
+from imqelm_jax.agent import StepInfo
+from imqelm_jax.config import (
+    ACTIVATIONS,
+    ConfigError,
+    _check_bool,
+    _check_choice,
+    _check_int,
+    _check_number,
+    _check_tuple,
+)
+
+OBS_SIZE = 4
+
+
+@dataclass(frozen=True)
+class IMQELMConfig:
+    """The paper's values where it gives them (gamma, kappa, T, the nets' sizes, §3.3,
+    §4.1); every other default is a measured choice (``docs/paper.md``)."""
+
+    # --- eqs. 5, 7 ---
+    gamma: float = 0.86
+    kappa: float = 0.92
+    # --- eqs. 1, 6: R = xi H + eta r_ex (the paper gives no values) ---
+    intrinsic: bool = True  # False: the plain-RL ablation (xi ignored)
+    xi: float = 2.0
+    eta: float = 1.0
+    lam: float = 4.0
+    # --- the ELMs: action Net(4, n, 1), evaluation Net(5, n, 2) ---
+    n_hidden: int = 8
+    activation: str = "bipolar_sigmoid"
+    weight_range: float = 2.0  # hidden weights ~ U[-w, w] on the scaled inputs
+    bias_range: float = 1.0  # hidden thresholds ~ U[-b, b]
+    # inputs are divided by these (theta rad, theta_dot rad/s, x m, x_dot m/s): the reward
+    # band's width and a tenth of it per step, so that the random hidden units bend inside
+    # the states a balancing robot visits (with Si & Wang's 12 deg, 120 deg/s they are
+    # nearly linear there, and V cannot be peaked at the upright: the fit then sees no
+    # action gap; docs/learning.md)
+    obs_scale: tuple[float, float, float, float] = (0.025, 0.25, 0.25, 0.25)
+    # the force level enters h_q as gain * level (0: the hidden layer sees the state only,
+    # and the force enters through the (a - abar) F term)
+    action_input_gain: float = 0.0
+    q_head: str = "value_force"  # fixed: Q = V + a F (kept as a field for the export)
+    # --- action set A (fractions of max_force) and exploration ---
+    force_levels: tuple[float, ...] = (-1.0, 1.0)
+    behaviour: str = "actor"  # fixed: the action ELM acts (kept for the export)
+    actor_noise: float = 0.5  # std of Gaussian noise on u(s) while learning, at the start
+    noise_decay: float = 0.97  # multiplies the noise std after each fall
+    min_noise: float = 0.1
+    # the noise is redrawn every noise_hold steps (1: every step): held, a force
+    # perturbation moves the state further than one step's, which the fit can see
+    noise_hold: int = 1
+    # the F regressor is f_scale (a - abar) h: a large scale weakens the ridge prior on F
+    # (the action gap is O(T), Baird 1994; Tallec et al. 2019)
+    f_scale: float = 1.0
+    actor_init: float = 1.0  # the action ELM's output weights start ~ U[-r, r]
+    # ... except its bias, which starts at 0: a drawn controller pushes no way at the
+    # upright (a constant push makes most random controllers fall within 10 steps)
+    actor_zero_bias: bool = True
+    # --- the closed-form solves ---
+    ridge: float = 1.0  # 1/C: the prior's weight (P_0 = I / ridge)
+    critic_forgetting: float = 0.999
+    # "rls": regression on the eq. 7 targets (recursive least squares); "lstd": the
+    # fixed point of the eq. 4 backup over the samples (recursive LSTD, Bradtke & Barto 1996)
+    critic: str = "lstd"
+    actor_forgetting: float = 0.999
+    # the action the evaluation ELM is fitted at: "applied" (the force level taken) or
+    # "actor" (the action ELM's continuous output, as in Si & Wang's ADHDP)
+    critic_action: str = "applied"
+    # "advantage": Q(s, a) = V + (a - abar(s)) F, the hidden layer fed abar(s), the
+    # policy's mean force; "value_force": Q = V + a F at h_q(s, a)
+    q_form: str = "advantage"
+    actor_target: str = "gradient"  # "gradient": u + actor_step F; "greedy": argmax_a Q
+    actor_step: float = 1.0
+    actor_clip: float = 2.0  # |u*| <= this
+    # a fall is valued fall_scale times eq. 2's -1/(1 - gamma) (see observe)
+    fall_scale: float = 2.0
+    bootstrap: str = "mean"  # V(s') under the policy ("mean") or max_a Q(s', a) ("max")
+    # also learn from the mirrored transition (-s, -a, r, -s') (the robot is symmetric)
+    mirror: bool = True
+    # False: the output weights never change (the no-learning controls: random ELM actors)
+    learn: bool = True
+    # --- re-draw when learning stalls ---
+    reinit_when_stuck: bool = True
+    stuck_history: int = 3
+    stuck_diff: int = 100
+    solve_every: int = 64  # the protocol's block length (the solves are per step)
+
+    @property
+    def n_actions(self) -> int:
+        return len(self.force_levels)
+
+    @property
+    def effective_xi(self) -> float:
+        return self.xi if self.intrinsic else 0.0
+
+
+def validate(cfg: IMQELMConfig, prefix: str = "agent.") -> IMQELMConfig:
+    p = prefix
+    _check_number(p + "gamma", cfg.gamma, 0.0, 1.0, hi_open=True)
+    _check_number(p + "kappa", cfg.kappa, 0.0, 1.0, lo_open=True)
+    _check_bool(p + "intrinsic", cfg.intrinsic)
+    _check_number(p + "xi", cfg.xi, -10.0, 10.0)
+    _check_number(p + "eta", cfg.eta, -10.0, 10.0)
+    _check_number(p + "lam", cfg.lam, 0.0, 1e3, lo_open=True)
+    _check_int(p + "n_hidden", cfg.n_hidden, 1, 1024)
+    _check_choice(p + "activation", cfg.activation, ACTIVATIONS)
+    _check_number(p + "weight_range", cfg.weight_range, 0.0, 1e3, lo_open=True)
+    _check_number(p + "bias_range", cfg.bias_range, 0.0, 1e3)
+    _check_tuple(p + "obs_scale", cfg.obs_scale, OBS_SIZE, OBS_SIZE)
+    for i, s in enumerate(cfg.obs_scale):
+        _check_number(f"{p}obs_scale[{i}]", s, 0.0, 1e6, lo_open=True)
+    _check_number(p + "action_input_gain", cfg.action_input_gain, 0.0, 100.0)
+    _check_choice(p + "q_head", cfg.q_head, ("value_force",))
+    _check_tuple(p + "force_levels", cfg.force_levels, 2, 64)
+    for i, f in enumerate(cfg.force_levels):
+        _check_number(f"{p}force_levels[{i}]", f, -1.0, 1.0)
+    _check_choice(p + "behaviour", cfg.behaviour, ("actor",))
+    _check_number(p + "actor_noise", cfg.actor_noise, 0.0, 10.0)
+    _check_number(p + "noise_decay", cfg.noise_decay, 0.0, 1.0, lo_open=True)
+    _check_number(p + "min_noise", cfg.min_noise, 0.0, 10.0)
+    _check_number(p + "actor_init", cfg.actor_init, 0.0, 1e3)
+    _check_number(p + "ridge", cfg.ridge, 0.0, 1e6, lo_open=True)
+    _check_number(p + "critic_forgetting", cfg.critic_forgetting, 0.0, 1.0, lo_open=True)
+    _check_number(p + "actor_forgetting", cfg.actor_forgetting, 0.0, 1.0, lo_open=True)
+    _check_choice(p + "critic_action", cfg.critic_action, ("applied", "actor"))
+    _check_choice(p + "critic", cfg.critic, ("rls", "lstd"))
+    _check_choice(p + "q_form", cfg.q_form, ("advantage", "value_force"))
+    _check_choice(p + "actor_target", cfg.actor_target, ("gradient", "greedy"))
+    _check_choice(p + "bootstrap", cfg.bootstrap, ("mean", "max"))
+    _check_int(p + "noise_hold", cfg.noise_hold, 1, 1_000_000)
+    _check_number(p + "f_scale", cfg.f_scale, 0.0, 1e6, lo_open=True)
+    _check_number(p + "fall_scale", cfg.fall_scale, 0.0, 1e3)
+    _check_number(p + "actor_step", cfg.actor_step, 0.0, 1e3)
+    _check_number(p + "actor_clip", cfg.actor_clip, 0.0, 1e3, lo_open=True)
+    _check_bool(p + "learn", cfg.learn)
+    _check_bool(p + "actor_zero_bias", cfg.actor_zero_bias)
+    _check_bool(p + "mirror", cfg.mirror)
+    if cfg.mirror and sorted(cfg.force_levels) != sorted(-f for f in cfg.force_levels):
+        raise ConfigError(f"{p}force_levels must be symmetric (each level's negative a level "
+                          f"too) when {p}mirror is true; got {cfg.force_levels!r}")
+    _check_bool(p + "reinit_when_stuck", cfg.reinit_when_stuck)
+    _check_int(p + "stuck_history", cfg.stuck_history, 2, 1000)
+    _check_int(p + "stuck_diff", cfg.stuck_diff, 0, 1_000_000)
+    _check_int(p + "solve_every", cfg.solve_every, 1, 1_000_000)
+    if not isinstance(cfg.force_levels, tuple) or len(set(cfg.force_levels)) < 2:
+        raise ConfigError(f"{p}force_levels must hold at least 2 distinct levels, "
+                          f"got {cfg.force_levels!r}")
+    return cfg
+
+
+class IMQELMState(NamedTuple):
+    q: elm.ELM  # evaluation ELM Net(5, n, 2): beta[:, 0] -> V, beta[:, 1] -> F
+    actor: elm.ELM  # action ELM Net(4, n, 1)
+    q_rls: elm.RLSState  # the recursive solve of Q's 2(n + 1) output weights
+    actor_rls: elm.RLSState
+    trial_t: chex.Array  # int32 steps of the current trial
+    t: chex.Array  # int32 steps of the run (the exploration noise's counter)
+    sigma: chex.Array  # the exploration noise's std now
+    lengths: chex.Array  # (stuck_history,) int32 latest trials' lengths, oldest first
+    key: chex.PRNGKey  # for the re-draws
+
+
+def _draw(key: chex.PRNGKey, cfg: IMQELMConfig):
+    """Fresh random hidden layers for both ELMs, output weights at their priors (Q: 0; the
+    action ELM: U[-actor_init, actor_init], a random controller) and fresh RLS states."""
+    kq, ka, kb = jax.random.split(key, 3)
+    n, k = cfg.n_hidden, cfg.n_hidden + 1
+    q = elm.init(kq, OBS_SIZE + 1, n, 2, cfg.weight_range, cfg.bias_range)
+    actor = elm.init(ka, OBS_SIZE, n, 1, cfg.weight_range, cfg.bias_range)
+    beta_a = jax.random.uniform(kb, (k, 1), jnp.float32, -cfg.actor_init, cfg.actor_init)
+    if cfg.actor_zero_bias:
+        beta_a = beta_a.at[-1].set(0.0)
+    actor = actor._replace(beta=beta_a)
+    q_rls = elm.rls_init(2 * k, 1, cfg.ridge)
+    a_rls = elm.rls_init(k, 1, cfg.ridge)._replace(beta=beta_a)
+    return q, actor, q_rls, a_rls
+
+
+def init(key: chex.PRNGKey, cfg: IMQELMConfig) -> IMQELMState:
+    kd, kr = jax.random.split(key)
+    q, actor, q_rls, a_rls = _draw(kd, cfg)
+    return IMQELMState(q=q, actor=actor, q_rls=q_rls, actor_rls=a_rls,
+                       trial_t=jnp.zeros((), jnp.int32), t=jnp.zeros((), jnp.int32),
+                       sigma=jnp.asarray(cfg.actor_noise, jnp.float32),
+                       lengths=jnp.zeros((cfg.stuck_history,), jnp.int32), key=kr)
+
+
+# ------------------------------------------------------------------ evaluation and policy
+
+def _scale(obs, cfg: IMQELMConfig):
+    return obs / jnp.asarray(cfg.obs_scale, jnp.float32)
+
+
+def _levels(cfg: IMQELMConfig):
+    return jnp.asarray(cfg.force_levels, jnp.float32)
+
+
+def q_features(q: elm.ELM, obs, level, cfg: IMQELMConfig):
+    """h_q at (s, a), shape (n + 1,)."""
+    x = jnp.concatenate([_scale(obs, cfg), cfg.action_input_gain * level[None]])
+    return elm.features(q, x, cfg.activation)
+
+
+def phi(h, level):
+    """The regressors of ``Q = V + a F`` at features ``h`` (..., k): ``[h, a h]``."""
+    return jnp.concatenate([h, level[..., None] * h], axis=-1)
+
+
+def q_vector(beta):
+    """Q's output weights flattened to match :func:`phi` (V's column, then F's)."""
+    return jnp.concatenate([beta[:, 0], beta[:, 1]])
+
+
+def q_beta(vec, k: int):
+    return jnp.stack([vec[:k], vec[k:]], axis=1)
+
+
+def q_value(q: elm.ELM, obs, level, cfg: IMQELMConfig):
+    """Q(s, a) = V + a F at one force level."""
+    return jnp.sum(phi(q_features(q, obs, level, cfg), level) * q_vector(q.beta))
+
+
+def q_values(q: elm.ELM, obs, cfg: IMQELMConfig):
+    """Q(s, a) for every level of A, shape (n_actions,)."""
+    return jax.vmap(lambda lv: q_value(q, obs, lv, cfg))(_levels(cfg))
+
+
+def actor_output(actor: elm.ELM, obs, cfg: IMQELMConfig):
+    """The action ELM's output u(s) (unclipped)."""
+    return jnp.sum(elm.features(actor, _scale(obs, cfg), cfg.activation) * actor.beta[:, 0])
+
+
+def _nearest(u, cfg: IMQELMConfig):
+    return jnp.argmin(jnp.abs(_levels(cfg) - u)).astype(jnp.int32)
+
+
+def act(state: IMQELMState, obs, u, cfg: IMQELMConfig):
+    """The action ELM's force plus Gaussian noise (std ``actor_noise``, from the uniform
+    ``u`` through the inverse normal CDF; held for ``noise_hold`` steps, then drawn from
+    the run's own key and step counter), rounded to the nearest level of A."""
+    if cfg.noise_hold > 1:
+        z = jax.random.normal(jax.random.fold_in(state.key, state.t // cfg.noise_hold))
+    else:
+        z = jax.scipy.special.ndtri(jnp.clip(u, 1e-6, 1 - 1e-6))
+    noise = state.sigma * z
+    idx = _nearest(actor_output(state.actor, obs, cfg) + noise, cfg)
+    return idx, _levels(cfg)[idx]
+
+
+def act_greedy(state: IMQELMState, obs, cfg: IMQELMConfig):
+    """The trained controller: the action ELM's force rounded to A."""
+    return _levels(cfg)[_nearest(actor_output(state.actor, obs, cfg), cfg)]
+
+
+# ------------------------------------------------------------------ learning
+
+def mean_level(u, sigma, cfg: IMQELMConfig):
+    """abar(s): the expected force level of the behaviour policy at actor output ``u``
+    (Gaussian noise of std ``actor_noise``, rounded to the nearest level); the nearest
+    level itself without noise."""
+    levels = _levels(cfg)
+    if cfg.actor_noise == 0:
+        return levels[_nearest(u, cfg)]
+    sigma = jnp.maximum(sigma, 1e-6)
+    order = jnp.argsort(levels)
+    lv = levels[order]
+    mids = 0.5 * (lv[1:] + lv[:-1])
+    cdf = jax.scipy.stats.norm.cdf((mids - u) / sigma)
+    edges = jnp.concatenate([jnp.zeros((1,)), cdf, jnp.ones((1,))])
+    return jnp.sum(lv * (edges[1:] - edges[:-1]))
+
+
+def evaluation(q: elm.ELM, actor: elm.ELM, sigma, obs, cfg: IMQELMConfig):
+    """(V, F, abar) at state ``obs`` for the advantage form."""
+    abar = mean_level(actor_output(actor, obs, cfg), sigma, cfg)
+    out = elm.predict(q, jnp.concatenate([_scale(obs, cfg), cfg.action_input_gain * abar[None]]),
+                      cfg.activation)
+    return out[0], cfg.f_scale * out[1], abar
+
+
+def _learn(state: IMQELMState, obs, level, r_ex, next_obs, terminal, cfg: IMQELMConfig):
+    """One recursive closed-form solve of each ELM for the transition ``(s, a, r, s')``
+    (``level`` the applied force level). Returns the updated state (learned parts only)
+    and the diagnostics (V(t), H, R, the TD error, u(s), a*(s))."""
+    levels = _levels(cfg)
+    k = cfg.n_hidden + 1
+    vec = q_vector(state.q.beta)
+    if cfg.q_form == "advantage":
+        abar = mean_level(actor_output(state.actor, obs, cfg), state.sigma, cfg)
+        h_s = q_features(state.q, obs, abar, cfg)
+        x_sa = phi(h_s, cfg.f_scale * (level - abar))
+        v_prev = jnp.sum(h_s * state.q.beta[:, 0])
+        v_n, f_n, abar_n = evaluation(state.q, state.actor, state.sigma, next_obs, cfg)
+        v_boot = v_n if cfg.bootstrap == "mean" else v_n + jnp.max((levels - abar_n) * f_n)
+    else:
+        if cfg.critic_action == "actor":
+            level = jnp.clip(actor_output(state.actor, obs, cfg), -1.0, 1.0)
+        x_sa = phi(q_features(state.q, obs, level, cfg), level)
+        v_prev = jnp.max(q_values(state.q, obs, cfg))
+        v_boot = jnp.max(q_values(state.q, next_obs, cfg))
+    q_sa = jnp.sum(x_sa * vec)
+    v_fall = cfg.fall_scale * motivation.fallen_value(cfg.gamma)
+    v_next = jnp.where(terminal, v_fall, v_boot)
+    h = motivation.orientation(v_next, cfg.lam)
+    big_r = motivation.reward(h, r_ex, cfg.effective_xi, cfg.eta)
+    if cfg.critic == "rls":
+        # eq. 7 (with eq. 6's R); the bootstrap after a fall is the fallen robot's value
+        y = q_sa + cfg.kappa * (big_r + cfg.gamma * v_next - q_sa)
+        q_rls = elm.rls_update_one(state.q_rls, x_sa, y[None], cfg.critic_forgetting)
+        q = state.q._replace(beta=q_beta(q_rls.beta[:, 0], k))
+    else:
+        # LSTD: A = sum phi (phi - gamma phi')^T + ridge I, b = sum phi R; A^-1 (p) by
+        # Sherman-Morrison, b in beta; Q's weights move by kappa toward A^-1 b
+        x_next = jnp.zeros_like(x_sa) if cfg.q_form != "advantage" else phi(
+            q_features(state.q, next_obs, abar_n, cfg), jnp.zeros(()))
+        x_next = jnp.where(terminal, 0.0, x_next)
+        r_eff = big_r + jnp.where(terminal, cfg.gamma * v_fall, 0.0)
+        inv = state.q_rls.p / cfg.critic_forgetting
+        v = x_sa - cfg.gamma * x_next
+        iu = inv @ x_sa
+        vi = v @ inv
+        inv = inv - jnp.outer(iu, vi) / (1.0 + vi @ x_sa)
+        b = cfg.critic_forgetting * state.q_rls.beta[:, 0] + x_sa * r_eff
+        q_rls = elm.RLSState(beta=b[:, None], p=inv)
+        q = state.q._replace(beta=q_beta(vec + cfg.kappa * (inv @ b - vec), k))
+
+    # the improved action at s_t, read off the updated evaluation ELM (eq. 8)
+    h_a = elm.features(state.actor, _scale(obs, cfg), cfg.activation)
+    u_now = jnp.sum(h_a * state.actor.beta[:, 0])
+    if cfg.q_form == "advantage":
+        _, f_s, abar = evaluation(q, state.actor, state.sigma, obs, cfg)
+        if cfg.actor_target == "gradient":
+            a_star = u_now + cfg.actor_step * f_s
+        else:
+            a_star = levels[jnp.argmax((levels - abar) * f_s)]
+    else:
+        a_star = levels[jnp.argmax(q_values(q, obs, cfg))]
+    a_star = jnp.clip(a_star, -cfg.actor_clip, cfg.actor_clip)
+    a_rls = elm.rls_update_one(state.actor_rls, h_a, a_star[None], cfg.actor_forgetting)
+    actor = state.actor._replace(beta=a_rls.beta)
+    new = state._replace(q=q, actor=actor, q_rls=q_rls, actor_rls=a_rls)
+    diag = (v_next, h, big_r, motivation.td_error(r_ex, v_next, v_prev, cfg.gamma), u_now,
+            a_star)
+    return new, diag
+
+
+def observe(state: IMQELMState, obs, action, r_ex, next_obs, terminal, active,
+            cfg: IMQELMConfig):
+    """Steps 4 to 7 for one transition ``(s, a, r, s')``: V(t), H (eq. 1), R (eq. 6), the
+    TD error (eq. 4), then one recursive closed-form solve of each ELM; with ``mirror``,
+    a second one for the mirrored transition ``(-s, -a, r, -s')``, which the robot's
+    fore-aft symmetry makes as real as the first."""
+    f32 = jnp.float32
+    level = _levels(cfg)[action]
+    new, diag = _learn(state, obs, level, r_ex, next_obs, terminal, cfg)
+    if cfg.mirror:
+        new, _ = _learn(new, -obs, -level, r_ex, -next_obs, terminal, cfg)
+    v_next, h, big_r, td, u_now, a_star = diag
+    finite = (jnp.all(jnp.isfinite(new.q_rls.beta)) & jnp.all(jnp.isfinite(new.q_rls.p))
+              & jnp.all(jnp.isfinite(new.actor_rls.beta))
+              & jnp.all(jnp.isfinite(new.actor_rls.p)))
+    new = jax.tree.map(lambda a, b: jnp.where(finite & cfg.learn, a, b), new, state)
+    new = new._replace(trial_t=state.trial_t + 1, t=state.t + 1)
+    new = jax.tree.map(lambda a, b: jnp.where(active, a, b), new, state)
+    info = StepInfo(v=v_next.astype(f32), h=h.astype(f32), big_r=big_r.astype(f32),
+                    td=td.astype(f32), r_in=motivation.internal_error(u_now, a_star).astype(f32))
+    return new, info, None
+
+
+def store(state: IMQELMState, block, cfg: IMQELMConfig) -> IMQELMState:
+    """Nothing to store: the recursive solve has already taken every sample."""
+    del block, cfg
+    return state
+
+
+def solve(state: IMQELMState, key, active, cfg: IMQELMConfig) -> IMQELMState:
+    del key, active, cfg
+    return state
+
+
+def on_failure(state: IMQELMState, active, cfg: IMQELMConfig) -> IMQELMState:
+    """Ends the trial; with ``reinit_when_stuck``, re-draws both ELMs when the latest
+    trials all lasted about as long."""
+    lengths = jnp.concatenate([state.lengths[1:], state.trial_t[None]])
+    new = state._replace(trial_t=jnp.zeros((), jnp.int32), lengths=lengths,
+                         sigma=jnp.maximum(state.sigma * cfg.noise_decay, cfg.min_noise))
+    if cfg.reinit_when_stuck:
+        stuck = jnp.all(jnp.abs(jnp.diff(lengths)) <= cfg.stuck_diff)
+        key, sub = jax.random.split(state.key)
+        q, actor, q_rls, a_rls = _draw(sub, cfg)
+        fresh = new._replace(q=q, actor=actor, q_rls=q_rls, actor_rls=a_rls, key=key,
+                             lengths=jnp.zeros_like(lengths))
+        new = jax.tree.map(lambda a, b: jnp.where(stuck, a, b), fresh, new)
+    return jax.tree.map(lambda a, b: jnp.where(active, a, b), new, state)
+
+
+# ------------------------------------------------------------------ the batch form
+
+def window_solve(h, t, ridge: float, forgetting: float, prior=None):
+    """The batch form of the recursive solves: the ridge-regularised least squares over a
+    window of samples ``h`` (n, k), targets ``t`` (n, m), sample i weighted by
+    ``forgetting^(n - 1 - i)``, with the prior ``ridge forgetting^n |beta - prior|^2``:
+    what :func:`elm.rls_update_one` reaches after the same n samples from
+    ``P_0 = I / ridge``, ``beta_0 = prior``."""
+    n, k = h.shape
+    prior = jnp.zeros((k, t.shape[1]), h.dtype) if prior is None else prior
+    w = forgetting ** jnp.arange(n - 1, -1, -1, dtype=h.dtype)
+    reg = ridge * forgetting**n
+    gram = (h * w[:, None]).T @ h + reg * jnp.eye(k, dtype=h.dtype)
+    return jnp.linalg.solve(gram, (h * w[:, None]).T @ t + reg * prior)

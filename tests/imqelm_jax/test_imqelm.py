@@ -1,0 +1,171 @@
+"""The closed-form IM-Q-ELM (imqelm_jax/imqelm.py): its solves are the batch closed forms,
+it is pure and masked, its config is validated, and it runs in the protocol."""
+
+from dataclasses import replace
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from imqelm_jax import config as C
+from imqelm_jax import elm, imqelm, motivation, protocol
+
+
+def _cfg(**kw):
+    return replace(imqelm.IMQELMConfig(), **kw)
+
+
+def test_recursive_solve_equals_the_window_solve_with_forgetting():
+    """The per-step RLS update (what observe uses) equals the ridge solve over the window
+    with exponential weights and the prior at the initial output weights."""
+    rng = np.random.default_rng(0)
+    n, k = 200, 9
+    h = jnp.asarray(rng.uniform(-1, 1, (n, k)), jnp.float32)
+    t = jnp.asarray(rng.normal(size=(n, 1)), jnp.float32)
+    prior = jnp.asarray(rng.uniform(-1, 1, (k, 1)), jnp.float32)
+    ridge, mu = 1.0, 0.99
+    st = elm.rls_init(k, 1, ridge)._replace(beta=prior)
+    for i in range(n):
+        st = elm.rls_update_one(st, h[i], t[i], mu)
+    batch = imqelm.window_solve(h, t, ridge, mu, prior)
+    np.testing.assert_allclose(st.beta, batch, rtol=2e-3, atol=2e-3)
+
+
+def _batch_lstd(x, x_next, r, ridge, mu):
+    """LSTD over the window: A = sum w phi (phi - gamma phi')^T + ridge mu^n I, b = sum w phi r."""
+    n, p = x.shape
+    w = mu ** np.arange(n - 1, -1, -1)
+    a = (x * w[:, None]).T @ (x - x_next) + ridge * mu**n * np.eye(p)
+    return np.linalg.solve(a, (x * w[:, None]).T @ r)
+
+
+def test_recursive_lstd_equals_the_batch_fixed_point():
+    """The critic's recursive LSTD (Sherman-Morrison) equals the batch LSTD fixed point on
+    the same transitions; checked through observe with kappa 1 and learning switched to
+    the evaluation ELM only (the actor's changes do not enter a fixed-policy check, so the
+    policy is made deterministic: no noise)."""
+    cfg = _cfg(critic="lstd", kappa=1.0, critic_forgetting=0.995, intrinsic=False, mirror=False,
+               actor_noise=0.0, ridge=1.0, actor_forgetting=1.0, actor_step=0.0)
+    st = imqelm.init(jax.random.PRNGKey(1), cfg)
+    rng = np.random.default_rng(1)
+    xs, xns, rs = [], [], []
+    for _ in range(60):
+        s = jnp.asarray(rng.uniform(-0.05, 0.05, 4), jnp.float32)
+        s2 = s + jnp.asarray(rng.uniform(-0.01, 0.01, 4), jnp.float32)
+        idx, level = imqelm.act(st, s, jnp.asarray(0.5), cfg)
+        r = jnp.asarray(float(rng.integers(-1, 1)), jnp.float32)
+        abar = imqelm.mean_level(imqelm.actor_output(st.actor, s, cfg), st.sigma, cfg)
+        abar2 = imqelm.mean_level(imqelm.actor_output(st.actor, s2, cfg), st.sigma, cfg)
+        xs.append(np.asarray(imqelm.phi(imqelm.q_features(st.q, s, abar, cfg), level - abar)))
+        xns.append(cfg.gamma * np.asarray(
+            imqelm.phi(imqelm.q_features(st.q, s2, abar2, cfg), jnp.zeros(()))))
+        rs.append(float(r))
+        st, _, _ = imqelm.observe(st, s, idx, r, s2, jnp.asarray(False), jnp.asarray(True), cfg)
+    want = _batch_lstd(np.array(xs, np.float64), np.array(xns, np.float64),
+                       np.array(rs), cfg.ridge, cfg.critic_forgetting)
+    np.testing.assert_allclose(imqelm.q_vector(st.q.beta), want, rtol=1e-2, atol=1e-2)
+
+
+def test_observe_is_masked_and_learn_false_keeps_the_weights():
+    cfg = _cfg(actor_noise=0.5)
+    st = imqelm.init(jax.random.PRNGKey(0), cfg)
+    s = jnp.asarray([0.03, -0.2, 0.0, 0.1], jnp.float32)
+    s2 = s * 1.1
+    args = (s, jnp.asarray(1), jnp.asarray(-1.0), s2, jnp.asarray(False))
+    off, _, _ = imqelm.observe(st, *args, jnp.asarray(False), cfg)
+    for a, b in zip(jax.tree.leaves(off), jax.tree.leaves(st), strict=True):
+        np.testing.assert_array_equal(a, b)
+    on, info, _ = imqelm.observe(st, *args, jnp.asarray(True), cfg)
+    assert not np.allclose(on.q.beta, st.q.beta)
+    frozen, _, _ = imqelm.observe(st, *args, jnp.asarray(True), _cfg(actor_noise=0.5, learn=False))
+    np.testing.assert_array_equal(frozen.q.beta, st.q.beta)
+    np.testing.assert_array_equal(frozen.actor.beta, st.actor.beta)
+    assert int(frozen.trial_t) == 1
+    # eq. 1 on the evaluation of the state reached, eq. 6's reward
+    np.testing.assert_allclose(info.h, motivation.orientation(info.v, cfg.lam), rtol=1e-6)
+    np.testing.assert_allclose(info.big_r, cfg.xi * info.h - 1.0, rtol=1e-5)
+
+
+def test_a_fall_is_valued_fall_scale_times_eq_2():
+    cfg = _cfg(fall_scale=2.0)
+    st = imqelm.init(jax.random.PRNGKey(0), cfg)
+    s = jnp.zeros(4, jnp.float32)
+    _, info, _ = imqelm.observe(st, s, jnp.asarray(0), jnp.asarray(-1.0), s,
+                                jnp.asarray(True), jnp.asarray(True), cfg)
+    np.testing.assert_allclose(info.v, 2.0 * motivation.fallen_value(cfg.gamma), rtol=1e-6)
+
+
+def test_mean_level_is_the_expected_force_of_the_noisy_policy():
+    cfg = _cfg(actor_noise=0.5)
+    u, sigma = 0.3, jnp.asarray(0.5)
+    z = np.random.default_rng(0).normal(size=200_000) * 0.5
+    empirical = np.where(u + z >= 0, 1.0, -1.0).mean()
+    np.testing.assert_allclose(imqelm.mean_level(jnp.asarray(u), sigma, cfg), empirical, atol=0.01)
+    assert float(imqelm.mean_level(jnp.asarray(0.3), sigma, _cfg(actor_noise=0.0))) == 1.0
+
+
+def test_greedy_controller_rounds_the_action_elm_to_a_level():
+    cfg = _cfg(force_levels=(-1.0, -0.5, 0.0, 0.5, 1.0))
+    st = imqelm.init(jax.random.PRNGKey(3), cfg)
+    s = jnp.asarray([0.02, 0.1, 0.0, 0.0], jnp.float32)
+    u = float(imqelm.actor_output(st.actor, s, cfg))
+    want = min(cfg.force_levels, key=lambda lv: abs(lv - u))
+    assert float(imqelm.act_greedy(st, s, cfg)) == want
+
+
+def test_redraw_when_stuck_gives_new_hidden_layers():
+    cfg = _cfg(stuck_history=3, stuck_diff=5)
+    st = imqelm.init(jax.random.PRNGKey(0), cfg)
+    st = st._replace(trial_t=jnp.asarray(10, jnp.int32),
+                     lengths=jnp.asarray([0, 12, 11], jnp.int32))
+    new = imqelm.on_failure(st, jnp.asarray(True), cfg)
+    assert not np.allclose(new.q.w, st.q.w) and not np.allclose(new.actor.w, st.actor.w)
+    st2 = st._replace(lengths=jnp.asarray([0, 300, 11], jnp.int32))
+    kept = imqelm.on_failure(st2, jnp.asarray(True), cfg)
+    np.testing.assert_array_equal(kept.q.w, st.q.w)
+
+
+@pytest.mark.parametrize("field,value", [("critic", "sgd"), ("gamma", 1.0), ("kappa", 0.0),
+                                         ("actor_noise", -1.0), ("force_levels", (1.0,)),
+                                         ("critic_forgetting", 0.0), ("noise_hold", 0),
+                                         ("learn", "yes"), ("fall_scale", -1.0)])
+def test_bad_config_names_the_field(field, value):
+    with pytest.raises(C.ConfigError, match=f"agent.{field}"):
+        imqelm.validate(_cfg(**{field: value}))
+
+
+def test_mirror_needs_symmetric_levels():
+    with pytest.raises(C.ConfigError, match="agent.force_levels"):
+        imqelm.validate(_cfg(mirror=True, force_levels=(-1.0, 0.5)))
+
+
+def test_paper_preset_is_this_learner_and_q_elm_its_plain_ablation():
+    paper = C.preset("paper")
+    assert paper.algo == "im-q-elm" and isinstance(paper.agent, imqelm.IMQELMConfig)
+    plain = C.for_algo(paper, "q-elm")
+    assert plain.agent.intrinsic is False and paper.agent.intrinsic is True
+    control = C.for_algo(paper, "random-search")
+    assert control.agent.learn is False and control.agent.reinit_when_stuck
+    # the paper's values (§3.3, §4.1)
+    assert (paper.agent.gamma, paper.agent.kappa, paper.agent.n_hidden) == (0.86, 0.92, 8)
+
+
+def test_runs_in_the_protocol_and_random_search_learns_nothing():
+    cfg = C.preset("paper")
+    cfg = replace(cfg, protocol=replace(cfg.protocol, success_steps=200, max_failures=5,
+                                        chunk_steps=256, trace_steps=32, max_steps=4096))
+    keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(0), i))(jnp.arange(8))
+    for algo in ("im-q-elm", "random-search"):
+        c = C.validate(C.for_algo(cfg, algo))
+        runner = protocol.make_runner(c, devices=1)
+        start = runner.init(keys)
+        end = protocol.run_batch(runner, keys)
+        assert bool(np.all(np.asarray(end.done)))
+        assert np.all(np.asarray(end.nonfinite) == 0)
+        if algo == "random-search":  # re-drawn after every fall, never solved
+            w0, w1 = np.asarray(start.agent.actor.w), np.asarray(end.agent.actor.w)
+            assert not np.array_equal(w0, w1)
+            np.testing.assert_array_equal(np.asarray(end.agent.q.beta), 0.0)
+        else:
+            assert not np.allclose(np.asarray(end.agent.q.beta), 0.0)
