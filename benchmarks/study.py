@@ -33,7 +33,8 @@ _XI05 = {"agent.xi": 0.5, "agent.lam": 1.0}
 _FROZEN = {"agent.lr_initial": 0.0, "agent.lr_final": 0.0, "agent.lr_decrement": 0.0}
 #: the closed-form learner without learning: its output weights keep their random draw
 _NO_LEARN = {"agent.learn": False}
-_EVERY_FALL = {"agent.reinit_when_stuck": True, "agent.stuck_diff": 1_000_000}
+_EVERY_FALL = {"agent.reinit_when_stuck": True, "agent.stuck_diff": 1_000_000,
+               "agent.stuck_max_len": 1_000_000_000}
 VARIANTS: dict[str, tuple[str, dict, dict]] = {
     "paper": ("the paper preset: IM-Q-ELM solved in closed form (action ELM Net(4,8,1), "
               "evaluation ELM Net(5,8,2) Q = V + (a - abar) F, fixed random hidden layers, "

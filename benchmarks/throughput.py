@@ -1,38 +1,46 @@
 """Agent-steps per second of the vectorised learning loop, against its limit and its baseline.
 
-    python -m benchmarks.throughput                       # 256 and 1024 seeds, ~2 min, 2 CPUs
-    python -m benchmarks.throughput --seeds 256 --steps 2048 --json results/throughput.json
-    python -m benchmarks.throughput --profile             # also time a block's parts
+    python -m benchmarks.throughput                       # 256 and 1024 seeds, every learner
+    python -m benchmarks.throughput --seeds 1024 --steps 2048 --json results/throughput.json
+    python -m benchmarks.throughput --algos im-q-elm --profile   # also time a block's parts
 
-Measures, in one process:
+Measures, in one process, for each learner of ``--algos`` (default: the default sweep's,
+``benchmarks.sweep.DEFAULT_ALGOS``), the "paper" preset's learner (``im-q-elm``) first:
 
-(a) the full learning loop: ``protocol.make_runner`` with the ``q-reading`` preset, jit-compiled
+(a) the full learning loop: ``protocol.make_runner`` with the "paper" preset switched to
+    that learner (``config.for_algo``, as the sweep builds it), jit-compiled
     (``lower().compile()``, not timed), then timed chunks (by default one chunk of the
-    preset's 4096 steps, so that once-a-chunk work is amortised as in a sweep). So
-    that every run stays active while it is timed, ``protocol.max_failures`` is set to the
+    preset's 4096 steps, so that once-a-chunk work is amortised as in a sweep). So that
+    every run stays active while it is timed, ``protocol.max_failures`` is set to the
     number of steps run (a run falls at most once a step, so none is abandoned) and
     ``success_steps`` above it (none succeeds); only real steps are counted (the sum of
-    the runs' step counters), and the count of finished runs is checked to be 0. The cost
-    of a step does not depend on how full the replay buffer is (fixed-size, masked), so
-    the first chunks are representative of a whole run;
-(b) the environment alone: a vmapped, jit-compiled ``lax.scan`` rollout of the same TWIP
-    dynamics (``envs.twip.step``) under a fixed linear (LQR) policy, reset on a fall: the
-    limit for any learner on this robot;
-(c) ``benchmarks.numpy_reference``: the same algorithm and protocol in plain NumPy, one
-    run, a few thousand steps (best of 3).
+    the runs' step counters), and the count of finished runs is checked to be 0;
+(b) the environment alone (once, shared by every learner): a vmapped, jit-compiled
+    ``lax.scan`` rollout of the same TWIP dynamics (``envs.twip.step``) under a fixed
+    linear (LQR) policy, reset on a fall: the limit for any learner on this robot;
+(c) the learner's sequential NumPy reference, where it has one, one run, a few thousand
+    steps (best of 3), with the same protocol limits as (a): ``benchmarks.numpy_imqelm``
+    for the closed-form learner (``im-q-elm``, ``q-elm``, ``random-search``) and
+    ``benchmarks.numpy_reference`` for the discrete-action Q reading (``im-q-discrete``,
+    ``q-discrete``); the gradient readings have none.
 
 On a host with several devices (a CPU-only host is split into one host device per core
 before JAX starts, as the sweep does: ``imqelm_jax/host.py``) (a) is also timed sharded
 over all of them, printed beside the one-device loop with the ratio between the two
 (``sharded`` in the JSON); the targets below stay on the one-device loop.
 
-Prints a table with the ratios (targets, printed and not asserted: the learning loop at
-least 100x the NumPy reference and at least 1/10 of the env-only rollout) and, with
-``--json FILE``, writes ``learning_steps_per_s`` (a dict per seed count),
-``learning_steps_per_s_ref`` (at ``reference_seeds``: 256, or the first seed count when
-256 is not measured), ``env_only_steps_per_s``, ``numpy_reference_steps_per_s``,
+Prints a table with the ratios (issue 12's targets, printed and not asserted: the paper
+preset's learner at least 100x its NumPy reference and at least 1/3 of the env-only
+rollout, at 1024 seeds on one device) and, with ``--json FILE``, writes ``algorithm``
+(the paper preset's learner), its ``learning_steps_per_s`` (a dict per seed count),
+``learning_steps_per_s_ref`` (at ``reference_seeds``: 1024, or the first seed count when
+1024 is not measured), ``env_only_steps_per_s``, ``numpy_reference_steps_per_s``,
 ``speedup_vs_numpy`` and ``fraction_of_env_only`` (at the reference seed count; the
-``*_by_seeds`` keys hold every seed count), with the settings and the machine.
+``*_by_seeds`` keys hold every seed count), ``by_algorithm`` (the same figures for every
+learner measured; ``speedup_vs_numpy`` null without a NumPy reference), with the settings
+and the machine. ``--profile`` times the parts of a block of the paper preset's learner
+(act, env step, observe, on_failure, the protocol's bookkeeping; see
+:func:`profile_block`).
 """
 
 from __future__ import annotations
@@ -46,7 +54,15 @@ import time
 from dataclasses import replace
 
 TARGET_SPEEDUP_VS_NUMPY = 100.0
-TARGET_FRACTION_OF_ENV_ONLY = 0.1
+TARGET_FRACTION_OF_ENV_ONLY = 1.0 / 3.0
+#: the seed count the headline figures are taken at (issue 12)
+REFERENCE_SEEDS = 1024
+#: the learners with a sequential NumPy reference: algorithm -> module in ``benchmarks``
+NUMPY_REFERENCES = {"im-q-elm": "numpy_imqelm", "q-elm": "numpy_imqelm",
+                    "random-search": "numpy_imqelm", "im-q-discrete": "numpy_reference",
+                    "q-discrete": "numpy_reference"}
+#: the learners :func:`profile_block` can split (the modules with imqelm's act signature)
+PROFILED = ("im-q-elm", "q-elm", "random-search")
 
 
 class UsageError(Exception):
@@ -54,25 +70,32 @@ class UsageError(Exception):
 
 
 def parse_args(argv):
+    from benchmarks.sweep import DEFAULT_ALGOS
+
     ap = argparse.ArgumentParser(prog="python -m benchmarks.throughput", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", default="256,1024",
-                    help="comma-separated numbers of runs (seeds) for (a) and (b)")
+                    help="comma-separated numbers of runs (seeds) for (a) and (b), e.g. "
+                    "256,1024,4096")
+    ap.add_argument("--algos", default=DEFAULT_ALGOS,
+                    help="comma-separated learners (default: the default sweep's); the "
+                    "paper preset's learner is always measured, first")
     ap.add_argument("--steps", type=int, default=4096,
                     help="timed learning-loop steps per run (rounded up to whole chunks)")
     ap.add_argument("--chunk-steps", type=int, default=4096,
                     help="steps per jit call of the learning loop (a multiple of solve_every; "
-                    "default the Q-reading preset's, so that once-a-chunk work such as "
-                    "agent.begin_chunk is amortised as in a real sweep)")
+                    "default the preset's, so that once-a-chunk work is amortised as in a "
+                    "real sweep)")
     ap.add_argument("--warmup-chunks", type=int, default=0,
                     help="untimed chunks run after compilation, before timing")
     ap.add_argument("--env-steps", type=int, default=2048,
                     help="steps per env-only rollout (timed 3 times, best kept)")
     ap.add_argument("--numpy-steps", type=int, default=3000,
-                    help="steps of the one-run NumPy reference")
+                    help="steps of each one-run NumPy reference")
     ap.add_argument("--seed", type=int, default=0, help="base PRNG seed")
     ap.add_argument("--profile", action="store_true",
-                    help="also time a block's parts (steps, replay write, solve) separately")
+                    help="also time the parts of a block of the paper preset's learner "
+                    "(act, env step, observe, on_failure, bookkeeping)")
     ap.add_argument("--json", default=None, metavar="FILE", help="write the results here")
     return ap.parse_args(argv)
 
@@ -87,11 +110,32 @@ def _seed_counts(text: str) -> list[int]:
     return out
 
 
-def learning_config(total_steps: int, chunk_steps: int):
-    """The Q-reading preset with protocol limits that let no run finish in ``total_steps``."""
+def main_algorithm() -> str:
     from imqelm_jax import config as C
 
-    cfg = C.preset("q-reading")
+    return C.preset("paper").algo
+
+
+def _algo_list(text: str) -> list[str]:
+    from imqelm_jax import config as C
+
+    names = [s.strip() for s in text.split(",") if s.strip()]
+    known = C.algo_names()
+    bad = [n for n in names if n not in known]
+    if bad or not names:
+        raise UsageError(f"--algos: unknown learner {bad[0] if bad else text!r}; known: "
+                         f"{', '.join(known)}")
+    main = main_algorithm()
+    return [main] + [n for n in dict.fromkeys(names) if n != main]
+
+
+def learning_config(total_steps: int, chunk_steps: int, algo: str | None = None):
+    """The "paper" preset for learner ``algo`` (default: the preset's own), with protocol
+    limits that let no run finish in ``total_steps``."""
+    from imqelm_jax import config as C
+
+    cfg = C.preset("paper")
+    cfg = C.for_algo(cfg, cfg.algo if algo is None else algo)
     proto = replace(
         cfg.protocol,
         chunk_steps=chunk_steps,
@@ -103,10 +147,10 @@ def learning_config(total_steps: int, chunk_steps: int):
 
 
 def measure_learning(n_seeds: int, steps: int, chunk_steps: int, warmup_chunks: int,
-                     seed: int = 0, devices: int | None = 1) -> dict:
-    """(a): agent-steps/s of ``make_runner``'s compiled chunk, timed after compilation, on
-    ``devices`` (1: the plain chunk; None: sharded over all local devices, as the sweep
-    runs it, padding included)."""
+                     seed: int = 0, devices: int | None = 1, algo: str | None = None) -> dict:
+    """(a): agent-steps/s of ``make_runner``'s compiled chunk for learner ``algo``, timed
+    after compilation, on ``devices`` (1: the plain chunk; None: sharded over all local
+    devices, as the sweep runs it, padding included)."""
     import jax
     import jax.numpy as jnp
 
@@ -114,7 +158,7 @@ def measure_learning(n_seeds: int, steps: int, chunk_steps: int, warmup_chunks: 
 
     chunk_steps = min(chunk_steps, 64 * -(-steps // 64))  # no longer than asked for
     n_chunks = max(1, -(-steps // chunk_steps))
-    cfg = learning_config((n_chunks + warmup_chunks) * chunk_steps, chunk_steps)
+    cfg = learning_config((n_chunks + warmup_chunks) * chunk_steps, chunk_steps, algo)
     runner = protocol.make_runner(cfg, devices=devices)
     base = jax.random.PRNGKey(seed)
     keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(n_seeds))
@@ -141,6 +185,7 @@ def measure_learning(n_seeds: int, steps: int, chunk_steps: int, warmup_chunks: 
     run_s = time.perf_counter() - t1
     real_steps = int(jnp.sum(state.t)) - steps_before
     return {
+        "algorithm": cfg.algo,
         "seeds": n_seeds,
         "devices": runner.n_devices,
         "chunk_steps": chunk_steps,
@@ -202,181 +247,339 @@ def measure_env_only(n_seeds: int, steps: int, seed: int = 0, repeats: int = 3) 
             "steps_per_s": n_seeds * steps / best}
 
 
-def measure_numpy(steps: int, seed: int = 0, repeats: int = 3) -> dict:
-    """(c): the one-run NumPy reference (no run finishes: the same limits as (a)); the same
-    run ``repeats`` times, the fastest kept (the machine may be shared)."""
-    from benchmarks import numpy_reference
+def measure_numpy(steps: int, seed: int = 0, repeats: int = 3, algo: str | None = None):
+    """(c): the one-run NumPy reference of learner ``algo`` (None where it has none), with
+    the same protocol limits as (a) (no run finishes); the same run ``repeats`` times, the
+    fastest kept (the machine may be shared)."""
+    import importlib
 
-    cfg = learning_config(steps, 64)
-    runs = [numpy_reference.run(steps, seed, cfg) for _ in range(repeats)]
+    cfg = learning_config(steps, 64, algo)
+    name = NUMPY_REFERENCES.get(cfg.algo)
+    if name is None:
+        return None
+    ref = importlib.import_module(f"benchmarks.{name}")
+    runs = [ref.run(steps, seed, cfg) for _ in range(repeats)]
     r = min(runs, key=lambda r: r["wall_s"])
-    return {"steps": r["steps"], "run_s": r["wall_s"], "failures": r["failures"],
-            "repeats": repeats, "steps_per_s": r["steps"] / r["wall_s"]}
+    return {"module": f"benchmarks.{name}", "steps": r["steps"], "run_s": r["wall_s"],
+            "failures": r["failures"], "repeats": repeats,
+            "steps_per_s": r["steps"] / r["wall_s"]}
 
 
-def profile_block(n_seeds: int, seed: int = 0, repeats: int = 3) -> dict:
-    """Times one block's parts at ``n_seeds``: ``solve_every`` steps of ``protocol._step``,
-    the replay write (``agent.store``) and the solve (``agent.solve``), each jit-compiled
-    alone with its large operands donated or left out of its outputs (so that no copy of the
-    replay buffer is timed), plus passes over the buffer on their own: one sweep's
-    ``max_a Q(s', a)``, the greedy force at the buffer's states, and a Gram matrix of the
-    whole buffer (what ``agent.begin_chunk`` forms once a chunk, where it exists)."""
+def profile_block(n_seeds: int, seed: int = 0, repeats: int = 3,
+                  algo: str | None = None, warm_blocks: int = 8) -> dict:
+    """Where a block's time goes for the closed-form learner (``algo``: one of
+    :data:`PROFILED`, default the paper preset's), at ``n_seeds``, on one device.
+
+    ``steps_s``: one block (``solve_every`` steps) of ``protocol._step`` vmapped over the
+    runs, jit-compiled alone (state donated), best of ``repeats``. Its parts, each timed
+    alone as a vmapped ``lax.scan`` over the same block's recorded inputs: ``act`` (the
+    agent's state fixed, the observations and uniforms of the block), ``env_step``
+    (``envs.twip.step``, the ``env.reset`` the protocol computes at every step and the
+    select between them), ``observe`` (the learning update, carried over the block's
+    transitions), ``on_failure`` (carried over the block's falls); ``bookkeeping`` is the
+    block with act, observe and on_failure stubbed out (no cost) minus the env step
+    alone: trial lengths, traces, masks. ``unaccounted``: ``steps_s`` minus the parts'
+    sum (XLA fuses across the parts inside the block, so the split is an estimate).
+    ``saved_without_s``: how much the block gets faster with one part stubbed out (the
+    other estimate; the two agree where the parts are additive). ``block_s``: a whole
+    chunk of one block through ``make_runner`` (its random draws, ``store`` and
+    ``solve`` included). The runs first learn for ``warm_blocks`` blocks."""
+    import types
+
     import jax
     import jax.numpy as jnp
 
-    from imqelm_jax import agent as A
-    from imqelm_jax import protocol
+    from imqelm_jax import algorithms, protocol
+    from imqelm_jax.agent import StepInfo
 
-    cfg = learning_config(1 << 16, 64)
+    cfg = learning_config(1 << 16, 64, algo)
+    if cfg.algo not in PROFILED:
+        raise ValueError(f"profile_block splits {', '.join(PROFILED)}; got {cfg.algo!r}")
     ac = cfg.agent
-    _, params = protocol.env_params(cfg)
+    env, params = protocol.env_params(cfg)
+    lib = algorithms.get(cfg.algo).module
     runner = protocol.make_runner(cfg)
     base = jax.random.PRNGKey(seed)
     state = runner.init(jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(n_seeds)))
-    state = runner.chunk(state, jnp.asarray(0, jnp.int32))
-    us = jax.random.uniform(jax.random.PRNGKey(seed + 1), (n_seeds, ac.solve_every))
-    keys = jax.random.split(jax.random.PRNGKey(seed + 2), n_seeds)
-
-    def block_steps(rs, u):
-        def one(rs, u):
-            record, rs = protocol._step(rs, u, cfg, params, A)
-            return rs, record
-
-        return jax.lax.scan(one, rs, u)
-
-    def solve_betas(ag, k):
-        s = A.solve(ag, k, jnp.asarray(True), ac)
-        return s.q.beta, s.actor.beta
-
+    for i in range(warm_blocks):
+        state = runner.chunk(state, jnp.asarray(i, jnp.int32))
+    jax.block_until_ready(state.t)
+    block = ac.solve_every
+    us = jax.random.uniform(jax.random.PRNGKey(seed + 1), (n_seeds, block))
     levels = jnp.asarray(ac.force_levels, jnp.float32)
+    f32 = jnp.float32
 
-    def q_next(ag):  # one sweep's max_a Q(s', a) over the buffer
-        return jnp.max(A.phi(ag.replay.h_next, levels, ac) @ A.q_vector(ag.q.beta, ac), axis=1)
+    def stub_act(st, obs, u, c):
+        idx = jnp.minimum((u * len(c.force_levels)).astype(jnp.int32), c.n_actions - 1)
+        return idx, levels[idx]
 
-    def a_hat(ag):  # the greedy force of eq. 8 at the buffer's states
-        return jnp.argmax(A.phi(ag.replay.h_s, levels, ac) @ A.q_vector(ag.q.beta, ac), axis=1)
+    def stub_observe(st, obs, action, r_ex, next_obs, terminal, active, c):
+        new = st._replace(trial_t=st.trial_t + 1, t=st.t + 1)
+        new = jax.tree.map(lambda a, b: jnp.where(active, a, b), new, st)
+        z = jnp.zeros((), f32)
+        return new, StepInfo(v=z, h=z, big_r=z, td=z, r_in=z), None
 
-    def gram(ag):  # the Gram of the whole buffer (begin_chunk's, or every solve's before it)
-        rep = ag.replay
-        x_sa = A.phi(rep.h_s[jnp.arange(ac.replay_size), rep.action], levels[rep.action], ac)
-        return (x_sa * rep.valid[:, None]).T @ x_sa
+    def stub_on_failure(st, active, c):
+        return st
 
-    f_steps = jax.jit(jax.vmap(block_steps), donate_argnums=0)
-    f_store = jax.jit(jax.vmap(lambda ag, rec: A.store(ag, rec, ac)), donate_argnums=0)
-    f_solve = jax.jit(jax.vmap(solve_betas))
-    parts = {"q_next_one_sweep": jax.jit(jax.vmap(q_next)),
-             "greedy_force": jax.jit(jax.vmap(a_hat)),
-             "full_gram": jax.jit(jax.vmap(gram))}
+    def recording_observe(st, obs, action, r_ex, next_obs, terminal, active, c):
+        new, info, _ = lib.observe(st, obs, action, r_ex, next_obs, terminal, active, c)
+        return new, info, (obs, action, r_ex, next_obs, terminal, active)
 
-    def best_of(fn):
-        jax.block_until_ready(fn())
+    def variant(**stubs):
+        return types.SimpleNamespace(**{**{n: getattr(lib, n) for n in (
+            "act", "observe", "on_failure", "store", "solve")}, **stubs})
+
+    variants = {
+        "full": variant(),
+        "no_act": variant(act=stub_act),
+        "no_observe": variant(observe=stub_observe),
+        "no_on_failure": variant(on_failure=stub_on_failure),
+        "bare": variant(act=stub_act, observe=stub_observe, on_failure=stub_on_failure),
+    }
+
+    def steps_fn(agent_lib):
+        def run(rs, u):
+            def one(rs, u):
+                _, rs = protocol._step(rs, u, cfg, params, agent_lib)
+                return rs, None
+
+            return jax.lax.scan(one, rs, u)[0]
+
+        return jax.jit(jax.vmap(run), donate_argnums=0)
+
+    def env_run(rs, u):
+        # what _step does with the robot: a step, the reset it computes at every step, and
+        # the select between them
+        def one(carry, u):
+            es, obs, failures = carry
+            force = protocol.level_to_force(jnp.where(u < 0.5, -1.0, 1.0), params)
+            nobs, nes, _, fell, _ = env.step(rs.key, es, force, params)
+            failures = failures + fell.astype(jnp.int32)
+            r_obs, r_es = env.reset(protocol._reset_key(rs.key, failures), params)
+            nes = jax.tree.map(lambda a, b: jnp.where(fell, a, b), r_es, nes)
+            return (nes, jnp.where(fell, r_obs, nobs), failures), None
+
+        (es, obs, failures), _ = jax.lax.scan(one, (rs.env_state, rs.obs, rs.failures), u)
+        return rs._replace(env_state=es, obs=obs, failures=failures)
+
+    def copy(tree):
+        return jax.tree.map(jnp.copy, tree)
+
+    def best_of(fn, x, *rest, carry=True):
+        """Best time of ``fn(x, *rest)``; with ``carry`` the output (``x`` donated) is the
+        next ``x``."""
+        x = copy(x)
+        out = fn(x, *rest)
+        jax.block_until_ready(out)
         best = math.inf
         for _ in range(repeats):
+            x = out if carry else x
             t0 = time.perf_counter()
-            jax.block_until_ready(fn())
+            out = fn(x, *rest)
+            jax.block_until_ready(out)
             best = min(best, time.perf_counter() - t0)
         return best
 
-    holder = {"rs": state}
+    whole = {name: best_of(steps_fn(v), state, us) for name, v in variants.items()}
+    whole["env_only"] = best_of(jax.jit(jax.vmap(env_run), donate_argnums=0), state, us)
+    whole["make_runner_chunk"] = best_of(runner.chunk, state,
+                                         jnp.asarray(warm_blocks, jnp.int32))
 
-    def run_steps():
-        holder["rs"], holder["rec"] = f_steps(holder["rs"], us)
-        return holder["rs"].t
+    # the block's own inputs to each part, recorded from the full step
+    def record_run(rs, u):
+        rec_lib = variant(observe=recording_observe)
 
-    out = {"seeds": n_seeds, "block_steps": ac.solve_every}
-    out["steps_s"] = best_of(run_steps)
-    rec = holder["rec"]
+        def one(rs, u):
+            obs = rs.obs
+            record, rs = protocol._step(rs, u, cfg, params, rec_lib)
+            return rs, (obs, u, record)
 
-    def run_store():
-        holder["ag"] = f_store(holder.get("ag", holder["rs"].agent), rec)
-        return holder["ag"].replay.ptr
+        return jax.lax.scan(one, rs, u)[1]
 
-    out["store_s"] = best_of(run_store)
-    ag = holder["ag"]
-    out["solve_s"] = best_of(lambda: f_solve(ag, keys))
-    for name, f in parts.items():
-        out[f"solve_part_{name}_s"] = best_of(lambda f=f: f(ag))
-    total = out["steps_s"] + out["store_s"] + out["solve_s"]
-    out["solve_fraction"] = out["solve_s"] / total
-    out["steps_only_steps_per_s"] = n_seeds * ac.solve_every / out["steps_s"]
-    return out
+    obs_seq, _, (o, a, r, n, d, act_on) = jax.jit(jax.vmap(record_run))(copy(state), us)
+    agent = state.agent
+
+    def act_alone(ag, obs, u):
+        return jax.lax.map(lambda x: lib.act(ag, x[0], x[1], ac)[0], (obs, u))
+
+    def observe_alone(ag, o, a, r, n, d, on):
+        def one(ag, x):
+            return lib.observe(ag, *x, ac)[0], None
+
+        return jax.lax.scan(one, ag, (o, a, r, n, d, on))[0]
+
+    def fail_alone(ag, falls):
+        return jax.lax.scan(lambda ag, f: (lib.on_failure(ag, f, ac), None), ag, falls)[0]
+
+    f_act = jax.jit(jax.vmap(act_alone))
+    f_obs = jax.jit(jax.vmap(observe_alone))
+    f_fail = jax.jit(jax.vmap(fail_alone))
+    alone = {
+        "act": best_of(f_act, agent, obs_seq, us, carry=False),
+        "env_step": whole["env_only"],
+        "observe": best_of(f_obs, agent, o, a, r, n, d, act_on),
+        "on_failure": best_of(f_fail, agent, d & act_on),
+        "bookkeeping": max(whole["bare"] - whole["env_only"], 0.0),
+    }
+    full = whole["full"]
+    parts = dict(alone)
+    parts["unaccounted"] = full - sum(alone.values())
+    return {
+        "algorithm": cfg.algo,
+        "seeds": n_seeds,
+        "block_steps": block,
+        "method": f"each part alone on the block's recorded inputs, best of {repeats}, "
+                  "one device",
+        "block_s": whole["make_runner_chunk"],
+        "steps_s": full,
+        "parts_s": parts,
+        "shares": {k: v / full for k, v in parts.items()},
+        "saved_without_s": {"act": full - whole["no_act"],
+                            "observe": full - whole["no_observe"],
+                            "on_failure": full - whole["no_on_failure"],
+                            "act_observe_on_failure": full - whole["bare"]},
+        "variants_s": whole,
+        "steps_only_steps_per_s": n_seeds * block / full,
+        "block_steps_per_s": n_seeds * block / whole["make_runner_chunk"],
+        "env_only_steps_per_s": n_seeds * block / whole["env_only"],
+    }
 
 
 def _ratio(a, b):
+    if a is None or b is None:
+        return math.nan
     return a / b if b and math.isfinite(b) and b > 0 else math.nan
 
 
-def build_results(learning: dict, env_only: dict, numpy_ref: dict, seeds: list[int],
-                  sharded: dict | None = None) -> dict:
-    """``sharded``: {seeds: (a) over all local devices}, when there are several; the
-    targets stay on the one-device loop, against the one-core NumPy reference."""
-    ref = 256 if 256 in seeds else seeds[0]
+def _ref_seeds(seeds: list[int]) -> int:
+    return REFERENCE_SEEDS if REFERENCE_SEEDS in seeds else seeds[0]
+
+
+def _sharded(sharded: dict | None, learning: dict, seeds: list[int]) -> dict | None:
+    if not sharded:
+        return None
+    return {
+        "devices": next(iter(sharded.values()))["devices"],
+        "learning_steps_per_s": {str(n): sharded[n]["steps_per_s"] for n in seeds},
+        "speedup_vs_one_device": {str(n): _ratio(sharded[n]["steps_per_s"],
+                                                 learning[n]["steps_per_s"]) for n in seeds},
+        "details": {str(n): sharded[n] for n in seeds},
+    }
+
+
+def algorithm_figures(learning: dict, env_only: dict, numpy_ref: dict | None,
+                      seeds: list[int], sharded: dict | None = None) -> dict:
+    """One learner's figures: steps/s per seed count, against the env-only rollout and its
+    NumPy reference (None, and the speedups NaN, without one)."""
+    ref = _ref_seeds(seeds)
     lr = {str(n): learning[n]["steps_per_s"] for n in seeds}
     env = {str(n): env_only[n]["steps_per_s"] for n in seeds}
-    np_rate = numpy_ref["steps_per_s"]
+    np_rate = None if numpy_ref is None else numpy_ref["steps_per_s"]
     speed = {k: _ratio(v, np_rate) for k, v in lr.items()}
     frac = {k: _ratio(v, env[k]) for k, v in lr.items()}
     return {
-        "reference_seeds": ref,
         "learning_steps_per_s": lr,
         "learning_steps_per_s_ref": lr[str(ref)],
-        "env_only_steps_per_s": env[str(ref)],
-        "env_only_steps_per_s_by_seeds": env,
         "numpy_reference_steps_per_s": np_rate,
         "speedup_vs_numpy": speed[str(ref)],
         "speedup_vs_numpy_by_seeds": speed,
         "fraction_of_env_only": frac[str(ref)],
         "fraction_of_env_only_by_seeds": frac,
+        "compile_s": {str(n): learning[n]["compile_s"] for n in seeds},
+        "sharded": _sharded(sharded, learning, seeds),
+        "details": {"learning": {str(n): learning[n] for n in seeds},
+                    "numpy_reference": numpy_ref},
+    }
+
+
+def build_results(learning: dict, env_only: dict, numpy_ref: dict, seeds: list[int],
+                  sharded: dict | None = None, algorithm: str | None = None,
+                  others: dict | None = None) -> dict:
+    """``learning``, ``numpy_ref``, ``sharded`` ({seeds: (a) over all local devices}, when
+    there are several): the paper preset's learner ``algorithm``'s; ``others``: {learner:
+    (learning, numpy_ref or None, sharded or None)} for the rest. The targets are the
+    paper preset's learner's, on one device, against its one-core NumPy reference."""
+    algorithm = main_algorithm() if algorithm is None else algorithm
+    ref = _ref_seeds(seeds)
+    main = algorithm_figures(learning, env_only, numpy_ref, seeds, sharded)
+    by_algorithm = {algorithm: main}
+    for name, (lr, npr, sh) in (others or {}).items():
+        by_algorithm[name] = algorithm_figures(lr, env_only, npr, seeds, sh)
+    for fig in by_algorithm.values():
+        fig.pop("details")
+    speed, frac = main["speedup_vs_numpy"], main["fraction_of_env_only"]
+    env = {str(n): env_only[n]["steps_per_s"] for n in seeds}
+    return {
+        "algorithm": algorithm,
+        "reference_seeds": ref,
+        "learning_steps_per_s": main["learning_steps_per_s"],
+        "learning_steps_per_s_ref": main["learning_steps_per_s_ref"],
+        "env_only_steps_per_s": env[str(ref)],
+        "env_only_steps_per_s_by_seeds": env,
+        "numpy_reference_steps_per_s": main["numpy_reference_steps_per_s"],
+        "speedup_vs_numpy": speed,
+        "speedup_vs_numpy_by_seeds": main["speedup_vs_numpy_by_seeds"],
+        "fraction_of_env_only": frac,
+        "fraction_of_env_only_by_seeds": main["fraction_of_env_only_by_seeds"],
         "targets": {
+            "algorithm": algorithm,
+            "seeds": ref,
             "speedup_vs_numpy": TARGET_SPEEDUP_VS_NUMPY,
             "fraction_of_env_only": TARGET_FRACTION_OF_ENV_ONLY,
-            "speedup_vs_numpy_met": bool(speed[str(ref)] >= TARGET_SPEEDUP_VS_NUMPY),
-            "fraction_of_env_only_met": bool(frac[str(ref)] >= TARGET_FRACTION_OF_ENV_ONLY),
+            "speedup_vs_numpy_met": bool(speed >= TARGET_SPEEDUP_VS_NUMPY),
+            "fraction_of_env_only_met": bool(frac >= TARGET_FRACTION_OF_ENV_ONLY),
         },
-        "sharded": None if not sharded else {
-            "devices": next(iter(sharded.values()))["devices"],
-            "learning_steps_per_s": {str(n): sharded[n]["steps_per_s"] for n in seeds},
-            "speedup_vs_one_device": {str(n): _ratio(sharded[n]["steps_per_s"],
-                                                     learning[n]["steps_per_s"])
-                                      for n in seeds},
-            "details": {str(n): sharded[n] for n in seeds},
-        },
+        "sharded": main["sharded"],
+        "by_algorithm": by_algorithm,
         "details": {
             "learning": {str(n): learning[n] for n in seeds},
             "env_only": {str(n): env_only[n] for n in seeds},
             "numpy_reference": numpy_ref,
+            "by_algorithm": {name: {"learning": {str(n): lr[n] for n in seeds},
+                                    "numpy_reference": npr,
+                                    "sharded": None if not sh else {str(n): sh[n]
+                                                                    for n in seeds}}
+                             for name, (lr, npr, sh) in (others or {}).items()},
         },
     }
 
 
+def _x(v) -> str:
+    return "-" if v is None or not math.isfinite(v) else f"{v:,.1f}x"
+
+
 def format_table(res: dict) -> str:
-    rows = [("what", "seeds", "agent-steps/s", "x NumPy", "of env-only")]
-    for k, v in res["learning_steps_per_s"].items():
-        rows.append(("learning loop (jit, make_runner)", k, f"{v:,.0f}",
-                     f"{res['speedup_vs_numpy_by_seeds'][k]:,.1f}x",
-                     f"{res['fraction_of_env_only_by_seeds'][k]:.4f}"))
-    if res.get("sharded"):
-        sh = res["sharded"]
-        for k, v in sh["learning_steps_per_s"].items():
-            gain = sh["speedup_vs_one_device"][k]
-            rows.append((f"  over {sh['devices']} host devices ({gain:.2f}x one device)",
-                         k, f"{v:,.0f}",
-                         f"{_ratio(v, res['numpy_reference_steps_per_s']):,.1f}x",
-                         f"{_ratio(v, res['env_only_steps_per_s_by_seeds'][k]):.4f}"))
+    rows = [("what", "seeds", "agent-steps/s", "x its NumPy", "of env-only")]
+    for name, fig in res["by_algorithm"].items():
+        for k, v in fig["learning_steps_per_s"].items():
+            rows.append((f"learning loop: {name}", k, f"{v:,.0f}",
+                         _x(fig["speedup_vs_numpy_by_seeds"][k]),
+                         f"{fig['fraction_of_env_only_by_seeds'][k]:.4f}"))
+        sh = fig.get("sharded")
+        if sh:
+            for k, v in sh["learning_steps_per_s"].items():
+                gain = sh["speedup_vs_one_device"][k]
+                rows.append((f"  over {sh['devices']} host devices ({gain:.2f}x one device)",
+                             k, f"{v:,.0f}",
+                             _x(_ratio(v, fig["numpy_reference_steps_per_s"])),
+                             f"{_ratio(v, res['env_only_steps_per_s_by_seeds'][k]):.4f}"))
     for k, v in res["env_only_steps_per_s_by_seeds"].items():
-        rows.append(("env-only rollout (jit, LQR policy)", k, f"{v:,.0f}",
-                     f"{_ratio(v, res['numpy_reference_steps_per_s']):,.1f}x", "1"))
-    rows.append(("NumPy reference (one run)", "1", f"{res['numpy_reference_steps_per_s']:,.0f}",
-                 "1.0x", "-"))
+        rows.append(("env-only rollout (jit, LQR policy)", k, f"{v:,.0f}", "-", "1"))
+    for name, fig in res["by_algorithm"].items():
+        if fig["numpy_reference_steps_per_s"] is not None:
+            rows.append((f"NumPy reference: {name} (one run)", "1",
+                         f"{fig['numpy_reference_steps_per_s']:,.0f}", "1.0x", "-"))
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     lines = ["  ".join(c.ljust(w) if j == 0 else c.rjust(w)
                        for j, (c, w) in enumerate(zip(r, widths, strict=True))) for r in rows]
     lines.insert(1, "  ".join("-" * w for w in widths))
     t, ref = res["targets"], res["reference_seeds"]
     lines.append("")
-    lines.append(f"targets at {ref} seeds: learning loop >= {TARGET_SPEEDUP_VS_NUMPY:.0f}x NumPy: "
+    lines.append(f"targets for {res['algorithm']} at {ref} seeds on one device: learning loop "
+                 f">= {TARGET_SPEEDUP_VS_NUMPY:.0f}x its NumPy reference: "
                  f"{'met' if t['speedup_vs_numpy_met'] else 'NOT met'} "
-                 f"({res['speedup_vs_numpy']:,.1f}x); >= 1/{1 / TARGET_FRACTION_OF_ENV_ONLY:.0f} "
+                 f"({_x(res['speedup_vs_numpy'])}); >= 1/{1 / TARGET_FRACTION_OF_ENV_ONLY:.0f} "
                  f"of env-only: {'met' if t['fraction_of_env_only_met'] else 'NOT met'} "
                  f"({res['fraction_of_env_only']:.4f})")
     return "\n".join(lines)
@@ -384,12 +587,15 @@ def format_table(res: dict) -> str:
 
 def format_profile(p: dict) -> str:
     ms = lambda s: f"{1e3 * s:.1f} ms"  # noqa: E731
-    parts = ", ".join(f"{k[len('solve_part_'):-2]} {ms(v)}" for k, v in p.items()
-                      if k.startswith("solve_part_"))
-    return (f"profile at {p['seeds']} seeds, one block of {p['block_steps']} steps: steps "
-            f"{ms(p['steps_s'])}, replay write {ms(p['store_s'])}, solve {ms(p['solve_s'])} "
-            f"({100 * p['solve_fraction']:.0f} % of the block; alone: {parts}); the steps "
-            f"alone run at {p['steps_only_steps_per_s']:,.0f} agent-steps/s")
+    parts = ", ".join(f"{k} {ms(v)} ({100 * p['shares'][k]:.0f} %)"
+                      for k, v in p["parts_s"].items())
+    saved = ", ".join(f"{k} {ms(v)}" for k, v in p["saved_without_s"].items())
+    return (f"profile of {p['algorithm']} at {p['seeds']} seeds, one block of "
+            f"{p['block_steps']} steps ({p['method']}): steps {ms(p['steps_s'])} = {parts}; "
+            f"stubbed out, the block saves: {saved}; "
+            f"the whole block through make_runner {ms(p['block_s'])}; the steps alone run at "
+            f"{p['steps_only_steps_per_s']:,.0f} agent-steps/s, the env alone at "
+            f"{p['env_only_steps_per_s']:,.0f}")
 
 
 def _jsonable(x):
@@ -406,6 +612,7 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     try:
         seeds = _seed_counts(args.seeds)
+        algos = _algo_list(args.algos)
         for name in ("steps", "chunk_steps", "env_steps", "numpy_steps"):
             if getattr(args, name) < 1:
                 raise UsageError(f"--{name.replace('_', '-')} must be >= 1")
@@ -422,28 +629,38 @@ def main(argv=None) -> int:
     host.use_host_cores(max(seeds))  # as the sweep does: one host device per core
     import jax
 
-    learning, env_only, sharded = {}, {}, {}
+    measured = {}  # learner -> (learning, numpy_ref, sharded)
+    for algo in algos:
+        learning, sharded = {}, {}
+        for n in seeds:
+            print(f"learning loop: {algo}, {n} seeds ...", file=sys.stderr, flush=True)
+            learning[n] = measure_learning(n, args.steps, args.chunk_steps, args.warmup_chunks,
+                                           args.seed, algo=algo)
+            if learning[n]["finished_runs"]:
+                print(f"warning: {learning[n]['finished_runs']} runs of {algo} finished "
+                      "while timed", file=sys.stderr)
+            if jax.local_device_count() > 1:
+                print(f"learning loop: {algo}, {n} seeds over {jax.local_device_count()} "
+                      "devices ...", file=sys.stderr, flush=True)
+                sharded[n] = measure_learning(n, args.steps, args.chunk_steps,
+                                              args.warmup_chunks, args.seed, devices=None,
+                                              algo=algo)
+        if algo in NUMPY_REFERENCES:
+            print(f"NumPy reference: {algo} ...", file=sys.stderr, flush=True)
+        numpy_ref = measure_numpy(args.numpy_steps, args.seed, algo=algo)
+        measured[algo] = (learning, numpy_ref, sharded)
+    env_only = {}
     for n in seeds:
-        print(f"learning loop, {n} seeds ...", file=sys.stderr, flush=True)
-        learning[n] = measure_learning(n, args.steps, args.chunk_steps, args.warmup_chunks,
-                                       args.seed)
-        if learning[n]["finished_runs"]:
-            print(f"warning: {learning[n]['finished_runs']} runs finished while timed",
-                  file=sys.stderr)
-        if jax.local_device_count() > 1:
-            print(f"learning loop, {n} seeds over {jax.local_device_count()} devices ...",
-                  file=sys.stderr, flush=True)
-            sharded[n] = measure_learning(n, args.steps, args.chunk_steps, args.warmup_chunks,
-                                          args.seed, devices=None)
         print(f"env-only rollout, {n} seeds ...", file=sys.stderr, flush=True)
         env_only[n] = measure_env_only(n, args.env_steps, args.seed)
-    print("NumPy reference ...", file=sys.stderr, flush=True)
-    numpy_ref = measure_numpy(args.numpy_steps, args.seed)
 
-    res = build_results(learning, env_only, numpy_ref, seeds, sharded)
-    res["settings"] = {"seeds": seeds, "steps": args.steps, "chunk_steps": args.chunk_steps,
-                       "warmup_chunks": args.warmup_chunks, "env_steps": args.env_steps,
-                       "numpy_steps": args.numpy_steps, "seed": args.seed, "preset": "q-reading"}
+    main_algo = algos[0]
+    learning, numpy_ref, sharded = measured.pop(main_algo)
+    res = build_results(learning, env_only, numpy_ref, seeds, sharded, main_algo, measured)
+    res["settings"] = {"seeds": seeds, "algos": algos, "steps": args.steps,
+                       "chunk_steps": args.chunk_steps, "warmup_chunks": args.warmup_chunks,
+                       "env_steps": args.env_steps, "numpy_steps": args.numpy_steps,
+                       "seed": args.seed, "preset": "paper"}
     res["machine"] = {"jax_version": jax.__version__,
                       "devices": [str(d) for d in jax.devices()],
                       "cpu_count": os.cpu_count(),
@@ -451,8 +668,9 @@ def main(argv=None) -> int:
                       else None}
     print(format_table(res))
     if args.profile:
-        print(f"profiling a block at {seeds[0]} seeds ...", file=sys.stderr, flush=True)
-        res["profile"] = profile_block(seeds[0], args.seed)
+        n = _ref_seeds(seeds)
+        print(f"profiling a block of {main_algo} at {n} seeds ...", file=sys.stderr, flush=True)
+        res["profile"] = profile_block(n, args.seed, algo=main_algo)
         print(format_profile(res["profile"]))
     if args.json:
         path = os.path.abspath(args.json)

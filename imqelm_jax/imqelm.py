@@ -70,7 +70,10 @@ class IMQELMConfig:
     n_hidden: int = 8
     activation: str = "bipolar_sigmoid"
     weight_range: float = 2.0  # hidden weights ~ U[-w, w] on the scaled inputs
-    bias_range: float = 1.0  # hidden thresholds ~ U[-b, b]
+    bias_range: float = 1.0  # hidden thresholds ~ U[-b, b] (the evaluation ELM)
+    # the action ELM's thresholds ~ U[-b, b]: 0 with actor_zero_bias makes every drawn
+    # controller odd, u(-s) = -u(s), as the robot's symmetry asks of a balancing one
+    actor_bias_range: float = 1.0
     # inputs are divided by these (theta rad, theta_dot rad/s, x m, x_dot m/s): the reward
     # band's width and a tenth of it per step, so that the random hidden units bend inside
     # the states a balancing robot visits (with Si & Wang's 12 deg, 120 deg/s they are
@@ -124,6 +127,9 @@ class IMQELMConfig:
     reinit_when_stuck: bool = True
     stuck_history: int = 3
     stuck_diff: int = 100
+    # ... and all of them shorter than this: a run whose trials last long is learning, and
+    # its ELMs are kept even when those trials are alike
+    stuck_max_len: int = 1_000_000_000
     solve_every: int = 64  # the protocol's block length (the solves are per step)
 
     @property
@@ -147,6 +153,7 @@ def validate(cfg: IMQELMConfig, prefix: str = "agent.") -> IMQELMConfig:
     _check_choice(p + "activation", cfg.activation, ACTIVATIONS)
     _check_number(p + "weight_range", cfg.weight_range, 0.0, 1e3, lo_open=True)
     _check_number(p + "bias_range", cfg.bias_range, 0.0, 1e3)
+    _check_number(p + "actor_bias_range", cfg.actor_bias_range, 0.0, 1e3)
     _check_tuple(p + "obs_scale", cfg.obs_scale, OBS_SIZE, OBS_SIZE)
     for i, s in enumerate(cfg.obs_scale):
         _check_number(f"{p}obs_scale[{i}]", s, 0.0, 1e6, lo_open=True)
@@ -182,6 +189,7 @@ def validate(cfg: IMQELMConfig, prefix: str = "agent.") -> IMQELMConfig:
     _check_bool(p + "reinit_when_stuck", cfg.reinit_when_stuck)
     _check_int(p + "stuck_history", cfg.stuck_history, 2, 1000)
     _check_int(p + "stuck_diff", cfg.stuck_diff, 0, 1_000_000)
+    _check_int(p + "stuck_max_len", cfg.stuck_max_len, 1, 1_000_000_000)
     _check_int(p + "solve_every", cfg.solve_every, 1, 1_000_000)
     if not isinstance(cfg.force_levels, tuple) or len(set(cfg.force_levels)) < 2:
         raise ConfigError(f"{p}force_levels must hold at least 2 distinct levels, "
@@ -207,7 +215,7 @@ def _draw(key: chex.PRNGKey, cfg: IMQELMConfig):
     kq, ka, kb = jax.random.split(key, 3)
     n, k = cfg.n_hidden, cfg.n_hidden + 1
     q = elm.init(kq, OBS_SIZE + 1, n, 2, cfg.weight_range, cfg.bias_range)
-    actor = elm.init(ka, OBS_SIZE, n, 1, cfg.weight_range, cfg.bias_range)
+    actor = elm.init(ka, OBS_SIZE, n, 1, cfg.weight_range, cfg.actor_bias_range)
     beta_a = jax.random.uniform(kb, (k, 1), jnp.float32, -cfg.actor_init, cfg.actor_init)
     if cfg.actor_zero_bias:
         beta_a = beta_a.at[-1].set(0.0)
@@ -426,7 +434,8 @@ def on_failure(state: IMQELMState, active, cfg: IMQELMConfig) -> IMQELMState:
     new = state._replace(trial_t=jnp.zeros((), jnp.int32), lengths=lengths,
                          sigma=jnp.maximum(state.sigma * cfg.noise_decay, cfg.min_noise))
     if cfg.reinit_when_stuck:
-        stuck = jnp.all(jnp.abs(jnp.diff(lengths)) <= cfg.stuck_diff)
+        stuck = (jnp.all(jnp.abs(jnp.diff(lengths)) <= cfg.stuck_diff)
+                 & jnp.all(lengths <= cfg.stuck_max_len))
         key, sub = jax.random.split(state.key)
         q, actor, q_rls, a_rls = _draw(sub, cfg)
         fresh = new._replace(q=q, actor=actor, q_rls=q_rls, actor_rls=a_rls, key=key,

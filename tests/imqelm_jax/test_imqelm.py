@@ -88,12 +88,15 @@ def test_observe_is_masked_and_learn_false_keeps_the_weights():
 
 
 def test_a_fall_is_valued_fall_scale_times_eq_2():
-    cfg = _cfg(fall_scale=2.0)
-    st = imqelm.init(jax.random.PRNGKey(0), cfg)
+    """A fall's bootstrap is fall_scale times eq. 2's -1/(1 - gamma), IM on or off (valuing
+    it by eq. 6's R, -(xi + eta)/(1 - gamma), was measured worse: docs/learning.md)."""
     s = jnp.zeros(4, jnp.float32)
-    _, info, _ = imqelm.observe(st, s, jnp.asarray(0), jnp.asarray(-1.0), s,
-                                jnp.asarray(True), jnp.asarray(True), cfg)
-    np.testing.assert_allclose(info.v, 2.0 * motivation.fallen_value(cfg.gamma), rtol=1e-6)
+    for intrinsic in (True, False):
+        cfg = _cfg(fall_scale=2.0, intrinsic=intrinsic)
+        st = imqelm.init(jax.random.PRNGKey(0), cfg)
+        _, info, _ = imqelm.observe(st, s, jnp.asarray(0), jnp.asarray(-1.0), s,
+                                    jnp.asarray(True), jnp.asarray(True), cfg)
+        np.testing.assert_allclose(info.v, 2.0 * motivation.fallen_value(cfg.gamma), rtol=1e-6)
 
 
 def test_mean_level_is_the_expected_force_of_the_noisy_policy():

@@ -1,0 +1,334 @@
+"""A sequential NumPy implementation of the paper's learner, the closed-form IM-Q-ELM of
+``imqelm_jax/imqelm.py`` (``im-q-elm``, its ablation ``q-elm`` and the ``random-search``
+control), on the TWIP robot, one run at a time.
+
+This is the baseline that ``benchmarks/throughput.py`` times the vectorised JAX learner
+against: the same equations and the same protocol, written the way a NumPy user would
+write them -- a Python loop over steps, float64 arrays, no JAX in the loop. The robot
+(``env_step``, ``reset_state``, ``Params``) is ``benchmarks.numpy_reference``'s.
+
+What it transcribes, per step, for ``imqelm.IMQELMConfig``'s defaults (the "paper" preset):
+
+* the action: the action ELM's output ``u(s)`` plus Gaussian noise of std ``sigma`` (the
+  protocol's uniform through the inverse normal CDF; with ``noise_hold > 1`` a normal drawn
+  every ``noise_hold`` steps from the run's generator), rounded to the nearest force level;
+* the advantage form ``Q(s, a) = V + f_scale (a - abar(s)) F`` at the evaluation ELM's
+  features of ``(s, abar(s))``, ``abar`` the behaviour policy's mean level;
+* the evaluation ELM's recursive LSTD update (Sherman-Morrison on ``A^-1``, ``b`` decayed
+  by ``critic_forgetting``, weights moved by ``kappa`` toward ``A^-1 b``; or with
+  ``critic='rls'`` the RLS fit of the eq. 7 target), with eq. 1's H and eq. 6's R on
+  ``V(s')`` (a fall valued ``fall_scale`` times ``-1/(1-gamma)``);
+* the action ELM's RLS update toward ``u + actor_step F(s)`` (or the greedy level),
+  clipped to ``actor_clip``;
+* all of it twice with ``mirror``: the transition, then ``(-s, -a, r, -s')`` on the
+  updated weights; an update with a non-finite result is dropped;
+* after a fall: the noise decayed, and with ``reinit_when_stuck`` both ELMs re-drawn when
+  the last ``stuck_history`` trials all lasted within ``stuck_diff`` steps of each other;
+* the protocol of ``imqelm_jax.protocol._step``: trials, resets after a fall, failures,
+  success after ``success_steps``, abandonment after ``max_failures`` or at ``max_steps``
+  (the figures' traces are not kept: no result depends on them).
+
+With ``learn=False`` (``random-search``) the updates are skipped, not computed and thrown
+away: a NumPy user would not compute them.
+
+Random numbers (hidden layers, uniforms, reset states) come from a
+``numpy.random.Generator``; they do not reproduce JAX's streams.
+``tests/benchmarks/test_numpy_imqelm.py`` checks the update against ``imqelm.observe`` on
+the same weights and transitions.
+
+    from benchmarks import numpy_imqelm
+    numpy_imqelm.run(3000, seed=0)   # {'steps': 3000, 'failures': ..., 'wall_s': ...}
+
+The config is ``imqelm.IMQELMConfig``; that dataclass lives in a module that imports JAX,
+so passing no config imports it (the loop itself uses NumPy only).
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+import time
+from dataclasses import replace
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from benchmarks.numpy_reference import Params, activate, env_step, fallen_value, reset_state
+
+_NORMAL = statistics.NormalDist()
+_SQRT2 = math.sqrt(2.0)
+
+
+def default_config():
+    from imqelm_jax import imqelm
+
+    return imqelm.IMQELMConfig()
+
+
+class Hidden(NamedTuple):
+    """One draw of both ELMs: fixed hidden layers and the action ELM's initial weights."""
+
+    w_q: np.ndarray  # (5, n) evaluation ELM
+    b_q: np.ndarray  # (n,)
+    w_a: np.ndarray  # (4, n) action ELM
+    b_a: np.ndarray  # (n,)
+    beta_a: np.ndarray  # (n + 1,) the action ELM's initial output weights
+
+
+def draw(rng: np.random.Generator, cfg) -> Hidden:
+    """As ``imqelm._draw``: hidden layers U[-w, w], U[-b, b]; action weights
+    U[-actor_init, actor_init], the bias weight 0 with ``actor_zero_bias``."""
+    n, wr, br = cfg.n_hidden, cfg.weight_range, cfg.bias_range
+    w_q, b_q = rng.uniform(-wr, wr, (5, n)), rng.uniform(-br, br, n)
+    w_a, b_a = rng.uniform(-wr, wr, (4, n)), rng.uniform(-br, br, n)
+    beta_a = rng.uniform(-cfg.actor_init, cfg.actor_init, n + 1)
+    if cfg.actor_zero_bias:
+        beta_a[-1] = 0.0
+    return Hidden(w_q, b_q, w_a, b_a, beta_a)
+
+
+def _phi_cdf(x: float) -> float:
+    return 0.5 * (1.0 + math.erf(x / _SQRT2))
+
+
+class Agent:
+    """The closed-form learner's state for one run, and its per-step updates."""
+
+    def __init__(self, cfg, hidden: Hidden, rng: np.random.Generator | None = None):
+        if cfg.q_form != "advantage":
+            raise NotImplementedError("the NumPy reference implements q_form='advantage' "
+                                      "(imqelm.py's default) only")
+        self.cfg = cfg
+        self.rng = np.random.default_rng(0) if rng is None else rng
+        self.levels = np.asarray(cfg.force_levels, np.float64)
+        self.sorted_levels = np.sort(self.levels)
+        self.mids = 0.5 * (self.sorted_levels[1:] + self.sorted_levels[:-1])
+        self.scale = np.asarray(cfg.obs_scale, np.float64)
+        self.k = cfg.n_hidden + 1
+        self.xi = cfg.xi if cfg.intrinsic else 0.0
+        self.v_fall = cfg.fall_scale * fallen_value(cfg.gamma)
+        self.sigma = float(cfg.actor_noise)
+        self.trial_t = 0
+        self.t = 0
+        self.lengths = np.zeros(cfg.stuck_history, np.int64)
+        self.redraws = 0
+        self._noise = 0.0
+        self.set_weights(hidden)
+
+    def set_weights(self, hidden: Hidden) -> None:
+        """Both ELMs from ``hidden``, output weights at their priors (``imqelm._draw``)."""
+        k, ridge = self.k, self.cfg.ridge
+        self.w_q, self.b_q, self.w_a, self.b_a = (np.asarray(a, np.float64)
+                                                  for a in hidden[:4])
+        self.q_vec = np.zeros(2 * k)  # [V's column, F's column] of the evaluation ELM
+        self.q_b = np.zeros(2 * k)  # LSTD's b (RLS: unused, q_vec is RLS's beta)
+        self.q_p = np.eye(2 * k) / ridge  # LSTD's A^-1 (RLS: P)
+        self.a_beta = np.asarray(hidden.beta_a, np.float64).copy()
+        self.a_p = np.eye(k) / ridge
+
+    # --- the nets
+    def actor_features(self, obs: np.ndarray) -> np.ndarray:
+        z = (obs / self.scale) @ self.w_a + self.b_a
+        return np.append(activate(z, self.cfg.activation), 1.0)
+
+    def q_features(self, obs: np.ndarray, level: float) -> np.ndarray:
+        z = ((obs / self.scale) @ self.w_q[:4] + self.cfg.action_input_gain * level * self.w_q[4]
+             + self.b_q)
+        return np.append(activate(z, self.cfg.activation), 1.0)
+
+    def mean_level(self, u: float) -> float:
+        """abar: the behaviour policy's expected level at actor output ``u``."""
+        if self.cfg.actor_noise == 0:
+            return float(self.levels[np.argmin(np.abs(self.levels - u))])
+        sigma = max(self.sigma, 1e-6)
+        cdf = [_phi_cdf((m - u) / sigma) for m in self.mids]
+        edges = np.array([0.0, *cdf, 1.0])
+        return float(self.sorted_levels @ np.diff(edges))
+
+    def evaluation(self, q_vec: np.ndarray, obs: np.ndarray):
+        """(V, F, abar, h_q) at ``obs`` under the action ELM's current weights."""
+        abar = self.mean_level(float(self.actor_features(obs) @ self.a_beta))
+        h = self.q_features(obs, abar)
+        k = self.k
+        return float(h @ q_vec[:k]), self.cfg.f_scale * float(h @ q_vec[k:]), abar, h
+
+    # --- step 3: the action
+    def act(self, obs: np.ndarray, u: float) -> int:
+        c = self.cfg
+        if c.noise_hold > 1:
+            if self.t % c.noise_hold == 0:
+                self._noise = float(self.rng.standard_normal())
+            z = self._noise
+        else:
+            z = _NORMAL.inv_cdf(min(max(u, 1e-6), 1 - 1e-6))
+        out = float(self.actor_features(obs) @ self.a_beta) + self.sigma * z
+        return int(np.argmin(np.abs(self.levels - out)))
+
+    def act_greedy(self, obs: np.ndarray) -> float:
+        out = float(self.actor_features(obs) @ self.a_beta)
+        return float(self.levels[np.argmin(np.abs(self.levels - out))])
+
+    # --- steps 4 to 7: the learning update
+    def learn(self, obs, level: float, r_ex: float, next_obs, terminal: bool) -> None:
+        """One update of each ELM for ``(s, a, r, s')`` (``imqelm._learn``)."""
+        c, k = self.cfg, self.k
+        vec = self.q_vec
+        abar = self.mean_level(float(self.actor_features(obs) @ self.a_beta))
+        h_s = self.q_features(obs, abar)
+        x_sa = np.concatenate([h_s, c.f_scale * (level - abar) * h_s])
+        v_n, f_n, abar_n, h_n = self.evaluation(vec, next_obs)
+        v_boot = v_n if c.bootstrap == "mean" else v_n + float(np.max((self.levels - abar_n)
+                                                                      * f_n))
+        v_next = self.v_fall if terminal else v_boot
+        big_r = self.xi * math.tanh(0.5 * c.lam * v_next) + c.eta * r_ex  # eqs. 1, 6
+        lam = c.critic_forgetting
+        if c.critic == "rls":
+            q_sa = float(x_sa @ vec)
+            y = q_sa + c.kappa * (big_r + c.gamma * v_next - q_sa)  # eq. 7
+            q_vec, q_p = _rls(vec, self.q_p, x_sa, y, lam)
+            q_b = self.q_b
+        else:
+            # LSTD: the bootstrap's regressors at (s', abar(s')) carry no F (a = abar); a
+            # fall's value enters the reward instead
+            x_next = np.zeros(2 * k) if terminal else np.concatenate([h_n, np.zeros(k)])
+            r_eff = big_r + (c.gamma * self.v_fall if terminal else 0.0)
+            inv = self.q_p / lam
+            v = x_sa - c.gamma * x_next
+            iu = inv @ x_sa
+            vi = v @ inv
+            q_p = inv - np.outer(iu, vi) / (1.0 + vi @ x_sa)
+            q_b = lam * self.q_b + x_sa * r_eff
+            q_vec = vec + c.kappa * (q_p @ q_b - vec)
+
+        # the improved action at s, read off the updated evaluation ELM (eq. 8)
+        h_a = self.actor_features(obs)
+        u_now = float(h_a @ self.a_beta)
+        _, f_s, abar2, _ = self.evaluation(q_vec, obs)
+        if c.actor_target == "gradient":
+            a_star = u_now + c.actor_step * f_s
+        else:
+            a_star = float(self.levels[np.argmax((self.levels - abar2) * f_s)])
+        a_star = min(max(a_star, -c.actor_clip), c.actor_clip)
+        a_beta, a_p = _rls(self.a_beta, self.a_p, h_a, a_star, c.actor_forgetting)
+        self.q_vec, self.q_p, self.q_b, self.a_beta, self.a_p = q_vec, q_p, q_b, a_beta, a_p
+
+    def observe(self, obs, action: int, r_ex: float, next_obs, terminal: bool) -> None:
+        """``imqelm.observe``: the update, then (``mirror``) the mirrored transition's on
+        the updated weights; dropped whole when anything came out non-finite."""
+        if self.cfg.learn:
+            saved = (self.q_vec, self.q_p, self.q_b, self.a_beta, self.a_p)
+            level = float(self.levels[action])
+            with np.errstate(all="ignore"):  # a blow-up is dropped below
+                self.learn(obs, level, r_ex, next_obs, terminal)
+                if self.cfg.mirror:
+                    self.learn(-obs, -level, r_ex, -next_obs, terminal)
+            if not all(np.all(np.isfinite(a)) for a in (self.q_b if self.cfg.critic == "lstd"
+                                                        else self.q_vec, self.q_p,
+                                                        self.a_beta, self.a_p)):
+                self.q_vec, self.q_p, self.q_b, self.a_beta, self.a_p = saved
+        self.trial_t += 1
+        self.t += 1
+
+    def on_failure(self) -> None:
+        c = self.cfg
+        self.lengths = np.append(self.lengths[1:], self.trial_t)
+        self.trial_t = 0
+        self.sigma = max(self.sigma * c.noise_decay, c.min_noise)
+        if c.reinit_when_stuck and np.all(np.abs(np.diff(self.lengths)) <= c.stuck_diff):
+            self.set_weights(draw(self.rng, c))
+            self.lengths = np.zeros_like(self.lengths)
+            self.redraws += 1
+
+    @property
+    def q_beta(self) -> np.ndarray:
+        """The evaluation ELM's output weights in ``elm.ELM.beta``'s layout ``(k, 2)``."""
+        return np.stack([self.q_vec[: self.k], self.q_vec[self.k:]], axis=1)
+
+
+def _rls(beta: np.ndarray, p: np.ndarray, h: np.ndarray, t: float, forgetting: float):
+    """``elm.rls_update_one`` for one output."""
+    p = p / forgetting
+    ph = p @ h
+    gain = ph / (1.0 + h @ ph)
+    p = p - np.outer(gain, ph)
+    p = 0.5 * (p + p.T)
+    return beta + gain * (t - h @ beta), p
+
+
+def run(n_steps: int, seed: int, cfg: Any = None, *, protocol: Any = None,
+        env_overrides: tuple = (), record: bool = False) -> dict:
+    """Runs the protocol for one run for ``n_steps`` steps (continuing across trials), or
+    until the run is done, whichever comes first.
+
+    ``cfg``: an ``imqelm.IMQELMConfig`` (default: its defaults, the "paper" preset's) or a
+    whole ``config.Config`` (its agent, protocol and env overrides are used); ``protocol``:
+    a ``config.ProtocolConfig`` (default: the config's, else §4.1's). Returns ``steps,
+    failures, trial_lengths, wall_s`` (the loop's time), ``success``, ``done``,
+    ``nonfinite``, ``redraws`` and the learned ``q_beta`` and ``actor_beta``; with
+    ``record`` also ``obs`` (steps, 4) and ``action`` (steps,)."""
+    from imqelm_jax.config import Config, ProtocolConfig
+
+    if cfg is None:
+        cfg = default_config()
+    if isinstance(cfg, Config):
+        if cfg.env != "twip":
+            raise NotImplementedError("the NumPy reference implements the twip env only")
+        protocol = cfg.protocol if protocol is None else protocol
+        env_overrides = cfg.env_overrides or env_overrides
+        cfg = cfg.agent
+    proto = ProtocolConfig() if protocol is None else protocol
+    if proto.randomise_params:
+        raise NotImplementedError("the NumPy reference runs the nominal robot only")
+    params = replace(Params(), **dict(env_overrides))
+    rng = np.random.default_rng(seed)
+    agent = Agent(cfg, draw(rng, cfg), rng)
+
+    y = reset_state(rng, params)
+    t = trial_t = failures = nonfinite_falls = 0
+    trial_lengths: list[int] = []
+    success = done = False
+    obs_log, act_log = [], []
+
+    t0 = time.perf_counter()
+    while t < n_steps and not done:
+        obs = y[:4].copy()
+        idx = agent.act(obs, rng.random())
+        y_next, r_ex, fell, nonfinite = env_step(y, agent.levels[idx] * params.max_force,
+                                                 params)
+        agent.observe(obs, idx, r_ex, y_next[:4], fell)
+        if record:
+            obs_log.append(obs)
+            act_log.append(idx)
+        t += 1
+        trial_t += 1
+        success = (not fell) and trial_t >= proto.success_steps
+        if fell:
+            failures += 1
+            nonfinite_falls += int(nonfinite)
+            trial_lengths.append(trial_t)
+            agent.on_failure()
+            y = reset_state(rng, params)
+            trial_t = 0
+        else:
+            if success:
+                trial_lengths.append(trial_t)
+            y = y_next
+        done = success or failures > proto.max_failures or t >= proto.max_steps
+    wall_s = time.perf_counter() - t0
+
+    out = {
+        "steps": t,
+        "failures": failures,
+        "trial_lengths": np.asarray(trial_lengths[: proto.max_failures + 1], np.int64),
+        "wall_s": wall_s,
+        "success": success,
+        "done": done,
+        "nonfinite": nonfinite_falls,
+        "redraws": agent.redraws,
+        "q_beta": agent.q_beta,
+        "actor_beta": agent.a_beta.copy(),
+    }
+    if record:
+        out["obs"] = np.asarray(obs_log).reshape(-1, 4)
+        out["action"] = np.asarray(act_log, np.int64)
+    return out
