@@ -17,7 +17,6 @@ communication. At the end the per-run results are gathered with
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -57,7 +56,7 @@ def main(argv=None) -> int:
     from jax.experimental import multihost_utils
 
     from imqelm_jax import config as C
-    from imqelm_jax import protocol, stats
+    from imqelm_jax import outputs, protocol, stats
 
     overrides = dict(item.split("=", 1) for item in args.set)
     cfg = C.for_algo(replace(C.preset(args.preset), env=args.env), args.algo)
@@ -79,6 +78,7 @@ def main(argv=None) -> int:
              for k, v in per_run.items()}
     local["valid"] = np.arange(width) < len(mine)
     every = multihost_utils.process_allgather(local)  # leaves: (processes, width, ...)
+    status = 0
     if jax.process_index() == 0:
         flat = {k: np.asarray(v).reshape(-1, *np.shape(v)[2:]) for k, v in every.items()}
         valid = flat.pop("valid")
@@ -87,17 +87,21 @@ def main(argv=None) -> int:
         assert (runs["run_index"] == np.arange(args.seeds)).all()
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
-        np.savez_compressed(out / f"runs_{args.algo}.npz", **runs)
         summary = stats.summarize(runs["success"], runs["failures_before_success"],
                                   runs["balance_time_s"], runs["steps"])
         summary.update(processes=jax.process_count(), devices=jax.device_count(),
                        n_runs=args.seeds, config=C.to_dict(cfg))
-        (out / f"summary_{args.algo}.json").write_text(json.dumps(summary, indent=1,
-                                                                  default=float))
-        print(f"{args.algo}: {args.seeds} runs on {jax.process_count()} processes, "
-              f"success {100 * float(runs['success'].mean()):.1f} %; wrote {out}")
+        try:  # atomic: a full disk leaves the previous files whole
+            outputs.savez(out / f"runs_{args.algo}.npz", compressed=True, **runs)
+            outputs.write_json(out / f"summary_{args.algo}.json", summary, default=float)
+        except outputs.WriteError as e:  # the other processes still reach the barrier
+            print(f"error: {e}", file=sys.stderr)
+            status = 1
+        else:
+            print(f"{args.algo}: {args.seeds} runs on {jax.process_count()} processes, "
+                  f"success {100 * float(runs['success'].mean()):.1f} %; wrote {out}")
     multihost_utils.sync_global_devices("imqelm done")
-    return 0
+    return status
 
 
 if __name__ == "__main__":

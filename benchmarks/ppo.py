@@ -272,9 +272,15 @@ def main(argv=None) -> int:
                   verbose=not args.quiet)
     print(format_table(res))
     if args.json:
+        from imqelm_jax import outputs
+
         path = Path(args.json)
         path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(_jsonable(res), indent=1))
+        try:  # atomic: a full disk leaves the previous file whole
+            outputs.write_text(path, json.dumps(_jsonable(res), indent=1))
+        except outputs.WriteError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 1
         print(f"wrote {path}")
     return 0
 

@@ -15,8 +15,8 @@ Prints a table (compile s, run s, agent-steps/s, the rate against the smallest s
 of log peak RSS against log seeds) and PASS/FAIL of the largest size's peak RSS against
 ``--memory-limit-gib``; writes ``scaling.json``, ``scaling.txt`` and the log-log figure
 ``scaling.png``/``.svg`` into ``--out`` (``--json`` and ``--fig`` put them elsewhere).
-Exit status: 0 if every size ran and fits the limit, 1 if one failed or does not fit,
-2 for bad options.
+Exit status: 0 if every size ran and fits the limit, 1 if one failed or does not fit
+(or a file could not be written: one line naming it), 2 for bad options.
 """
 
 from __future__ import annotations
@@ -33,6 +33,8 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+
+from imqelm_jax import outputs
 
 ROOT = Path(__file__).resolve().parents[1]
 MAX_SEEDS = 65_536
@@ -376,18 +378,16 @@ def draw_figure(doc: dict, stem: Path) -> list[str]:
         fig.tight_layout()
         for ext in ("png", "svg"):
             p = stem.with_suffix(f".{ext}")
-            fig.savefig(p, dpi=120 if ext == "png" else None, bbox_inches="tight")
+            outputs.savefig(fig, p, dpi=120 if ext == "png" else None, bbox_inches="tight")
             written.append(str(p))
         plt.close(fig)
     return written
 
 
 def _write_json(path: Path, obj) -> None:
-    """Atomic write: an interrupted run never leaves a truncated file."""
+    """Atomic write: an interrupted run or a full disk never leaves a truncated file."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=1, allow_nan=False))
-    os.replace(tmp, path)
+    outputs.write_json(path, obj, allow_nan=False)
 
 
 def _clean(x):
@@ -401,6 +401,7 @@ def _clean(x):
     return x
 
 
+@outputs.exits_on_write_error  # a full disk: one line naming the file, exit 1
 def main(argv=None) -> int:
     try:
         args = parse_args(argv)
@@ -467,7 +468,7 @@ def main(argv=None) -> int:
     print(table)
     _write_json(json_path, _clean(doc))
     out.mkdir(parents=True, exist_ok=True)
-    (out / "scaling.txt").write_text(table + "\n")
+    outputs.write_text(out / "scaling.txt", table + "\n")
     written = [str(json_path), str(out / "scaling.txt")]
     if good:
         fig_stem.parent.mkdir(parents=True, exist_ok=True)

@@ -21,6 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
+from imqelm_jax import outputs
+
 # name -> (what it is, config overrides, env overrides). Each variant overrides one preset
 # (VARIANT_PRESET; the "paper" preset where not listed) and runs as that preset's
 # (IM on, IM off) pair (PAIRS) on the same seeds
@@ -257,10 +259,16 @@ def markdown(results: dict, n_seeds: int, env: str) -> str:
         "`elm-ac-control-no-learning`, `elm-ac-no-restart` against "
         "`elm-ac-control-one-draw`). For the no-learning controls IM and plain are the same "
         "agent (xi only enters through learning), so their two columns agree.",
+        "",
+        "The 256-seed studies of the gradient actor-critic and discrete-action Q readings "
+        "(run before the closed-form learner, under their old names) are kept in "
+        "`docs/history.md`; `python -m benchmarks.study --variants grad-ac,elm-ac-xi0.5,...` "
+        "re-runs any of them.",
     ]
     return "\n".join(lines) + "\n"
 
 
+@outputs.exits_on_write_error  # a full disk: one line naming the file, exit 1
 def main(argv=None) -> int:
     from benchmarks.sweep import UsageError, _positive_int, write_json
     from imqelm_jax import config as C
@@ -296,13 +304,13 @@ def main(argv=None) -> int:
             if all(a in res["algorithms"] for a in pair_of(v)) and res["n_runs"] == d["n_seeds"]:
                 d["variants"][v] = variant_from_sweep(res, v)
         write_json(out / "study.json", d)
-        Path(args.doc).write_text(markdown(d["variants"], d["n_seeds"], d["env"]))
+        outputs.write_text(args.doc, markdown(d["variants"], d["n_seeds"], d["env"]))
         return 0
     if args.render:
         import json
 
         d = json.loads(Path(args.render).read_text())
-        Path(args.doc).write_text(markdown(d["variants"], d["n_seeds"], d["env"]))
+        outputs.write_text(args.doc, markdown(d["variants"], d["n_seeds"], d["env"]))
         return 0
     if args.list:
         for k, (d, o, _) in VARIANTS.items():
@@ -343,7 +351,7 @@ def main(argv=None) -> int:
         write_json(out / "study.json", {"n_seeds": n, "env": args.env, "variants": results})
     md = markdown(results, n, args.env)
     Path(args.doc).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.doc).write_text(md)
+    outputs.write_text(args.doc, md)
     print(md)
     return 0
 

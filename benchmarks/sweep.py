@@ -277,6 +277,13 @@ def check_run_options(args, cfgs: dict, n_runs: int):
             meta = checkpoint.read_meta(out / "checkpoints" / name)
         except checkpoint.CheckpointError as e:
             raise UsageError(f"--resume: {e}") from None
+        if meta is not None and isinstance(meta.get("config"), dict):
+            try:  # a checkpoint of a learner since renamed: say its new name
+                C.from_dict(meta["config"])
+            except C.ConfigError as e:
+                raise UsageError(f"--resume: {out / 'checkpoints' / name}: {e}") from None
+            except (KeyError, TypeError):
+                pass  # not comparable: refused below as written with other options
         # a grid run's n_runs counts seeds x grid points: run_algo compares that one
         if meta is not None and (
                 meta.get("config") != json.loads(json.dumps(C.to_dict(cfg)))
@@ -610,19 +617,31 @@ def save_runs(path: Path, state, per_run: dict) -> None:
     outputs.savez(path, compressed=True, **arrays)
 
 
+#: the no-learning control every learner of a sweep is also compared with
+CONTROL = "random-search"
+
+
 def _comparisons(per_runs: dict, cfg) -> dict:
-    """IM minus plain on the same seeds, for each pair whose both runs are in."""
+    """IM minus plain on the same seeds, for each pair whose both runs are in, and each
+    learner minus the no-learning control (:data:`CONTROL`) when that ran too: a learner
+    is judged against what random ELM draws achieve without learning."""
     from imqelm_jax import stats
 
+    cap = cfg.protocol.max_failures + 1
     out = {}
+
+    def diff(a, b):
+        return stats.paired_difference(
+            a["success"], b["success"], np.where(a["success"], a["failures"], cap),
+            np.where(b["success"], b["failures"], cap))
+
     for im, plain in IM_PAIRS:
         if im in per_runs and plain in per_runs:
-            a, b = per_runs[im], per_runs[plain]
-            cap = cfg.protocol.max_failures + 1
-            out[f"{im} minus {plain}"] = stats.paired_difference(
-                a["success"], b["success"],
-                np.where(a["success"], a["failures"], cap),
-                np.where(b["success"], b["failures"], cap))
+            out[f"{im} minus {plain}"] = diff(per_runs[im], per_runs[plain])
+    if CONTROL in per_runs:
+        for name in per_runs:
+            if name != CONTROL:
+                out[f"{name} minus {CONTROL}"] = diff(per_runs[name], per_runs[CONTROL])
     return out
 
 

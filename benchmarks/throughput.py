@@ -292,7 +292,9 @@ def profile_block(n_seeds: int, seed: int = 0, repeats: int = 3,
     from imqelm_jax import algorithms, protocol
     from imqelm_jax.agent import StepInfo
 
-    cfg = learning_config(1 << 16, 64, algo)
+    # the protocol limits of the timed loop at its default length (measure_learning): no
+    # run finishes while profiled, and the trial-length array is the size it is there
+    cfg = learning_config(4096, 64, algo)
     if cfg.algo not in PROFILED:
         raise ValueError(f"profile_block splits {', '.join(PROFILED)}; got {cfg.algo!r}")
     ac = cfg.agent
@@ -382,7 +384,7 @@ def profile_block(n_seeds: int, seed: int = 0, repeats: int = 3,
         return best
 
     whole = {name: best_of(steps_fn(v), state, us) for name, v in variants.items()}
-    whole["env_only"] = best_of(jax.jit(jax.vmap(env_run), donate_argnums=0), state, us)
+    whole["env_only"] = best_of(jax.jit(jax.vmap(env_run)), state, us)
     whole["make_runner_chunk"] = best_of(runner.chunk, state,
                                          jnp.asarray(warm_blocks, jnp.int32))
 
@@ -673,12 +675,15 @@ def main(argv=None) -> int:
         res["profile"] = profile_block(n, args.seed, algo=main_algo)
         print(format_profile(res["profile"]))
     if args.json:
+        from imqelm_jax import outputs
+
         path = os.path.abspath(args.json)
         os.makedirs(os.path.dirname(path), exist_ok=True)
-        tmp = path + ".tmp"
-        with open(tmp, "w") as fh:
-            json.dump(_jsonable(res), fh, indent=1)
-        os.replace(tmp, path)
+        try:  # atomic: a full disk leaves the previous file whole
+            outputs.write_text(path, json.dumps(_jsonable(res), indent=1))
+        except outputs.WriteError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 1
         print(f"wrote {path}")
     return 0
 

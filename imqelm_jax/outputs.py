@@ -12,8 +12,10 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import functools
 import json
 import os
+import sys
 import tempfile
 from pathlib import Path
 
@@ -101,8 +103,9 @@ def write_text(path, text: str) -> None:
         f.write(text)
 
 
-def write_json(path, obj, indent: int | None = 1) -> None:
-    write_text(path, json.dumps(obj, indent=indent))
+def write_json(path, obj, indent: int | None = 1, **dumps_kwargs) -> None:
+    """``json.dumps(obj, indent=indent, **dumps_kwargs)`` to ``path``, atomically."""
+    write_text(path, json.dumps(obj, indent=indent, **dumps_kwargs))
 
 
 def savez(path, compressed: bool = False, **arrays) -> None:
@@ -119,3 +122,19 @@ def savefig(fig, path, **kwargs) -> None:
     kwargs.setdefault("format", path.suffix.lstrip("."))
     with atomic(path, "wb") as f:
         fig.savefig(f, **kwargs)
+
+
+def exits_on_write_error(main):
+    """Decorator for a job's ``main(argv) -> int``: a :class:`WriteError` (a full disk)
+    becomes its one line on stderr and exit status 1 instead of a traceback; the files
+    written before it are whole, since every one was written atomically."""
+
+    @functools.wraps(main)
+    def wrapped(*args, **kwargs):
+        try:
+            return main(*args, **kwargs)
+        except WriteError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 1
+
+    return wrapped

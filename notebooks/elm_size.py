@@ -22,7 +22,7 @@
 # protocol from the same seeds (run i uses `fold_in(SEED, i)`; with another hidden size the
 # random hidden layer differs, so runs are matched by key, not by features). Per size: the
 # success rate (Wilson 95 % interval), falls before success, mean trial length, trial length
-# against trial number, and the wall time per agent step (the FQI solve grows with the
+# against trial number, and the wall time per agent step (the recursive solves grow with the
 # hidden size).
 #
 # Everything calls the package (`benchmarks.sweep.run_algo`, `imqelm_jax.config`,

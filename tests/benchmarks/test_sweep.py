@@ -77,3 +77,20 @@ def test_too_many_devices_on_a_cpu_host_says_how_many_there_could_be(tmp_path, u
                        capture_output=True, text=True, timeout=120)
     assert p.returncode == 2 and "Traceback" not in p.stderr
     assert f"one device per core, {n - 1} here" in p.stderr, p.stderr
+
+
+def test_resume_of_a_renamed_learners_checkpoint_names_the_new_name(tmp_path, monkeypatch,
+                                                                      capsys):
+    """A checkpoint written when im-q-elm was the discrete-action Q reading (now
+    im-q-discrete) is refused before anything runs, naming the new name."""
+    from imqelm_jax import checkpoint
+    from imqelm_jax import config as C
+
+    old = C.to_dict(C.for_algo(C.preset("paper"), "im-q-discrete"))
+    old["algo"] = "im-q-elm"
+    (tmp_path / "checkpoints" / "im-q-elm").mkdir(parents=True)
+    monkeypatch.setattr(checkpoint, "read_meta",
+                        lambda d: {"config": old, "seed": 0, "n_runs": 2})
+    rc = sweep.main(["--resume", str(tmp_path), "--algos", "im-q-elm", "--seeds", "2"])
+    assert rc == 2
+    assert "now named 'im-q-discrete'" in capsys.readouterr().err
