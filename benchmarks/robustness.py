@@ -383,15 +383,8 @@ def make_figure(doc: dict, out: Path) -> list[str]:
 # ------------------------------------------------------------------ main
 
 
+@outputs.exits_on_write_error  # a full disk: one line naming the file, exit 1
 def main(argv=None) -> int:
-    try:
-        return _main(argv)
-    except outputs.WriteError as e:  # a full disk: the files written before are whole
-        print(f"error: {e}", file=sys.stderr)
-        return 1
-
-
-def _main(argv) -> int:
     from imqelm_jax import config as C
 
     args = parse_args(argv)

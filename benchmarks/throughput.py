@@ -300,7 +300,7 @@ def profile_block(n_seeds: int, seed: int = 0, repeats: int = 3,
     ac = cfg.agent
     env, params = protocol.env_params(cfg)
     lib = algorithms.get(cfg.algo).module
-    runner = protocol.make_runner(cfg)
+    runner = protocol.make_runner(cfg, devices=1)  # one device, as the parts are timed
     base = jax.random.PRNGKey(seed)
     state = runner.init(jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(n_seeds)))
     for i in range(warm_blocks):
@@ -329,8 +329,9 @@ def profile_block(n_seeds: int, seed: int = 0, repeats: int = 3,
         return new, info, (obs, action, r_ex, next_obs, terminal, active)
 
     def variant(**stubs):
+        # store and solve are optional (an online learner has neither)
         return types.SimpleNamespace(**{**{n: getattr(lib, n) for n in (
-            "act", "observe", "on_failure", "store", "solve")}, **stubs})
+            "act", "observe", "on_failure", "store", "solve") if hasattr(lib, n)}, **stubs})
 
     variants = {
         "full": variant(),
@@ -350,20 +351,20 @@ def profile_block(n_seeds: int, seed: int = 0, repeats: int = 3,
 
         return jax.jit(jax.vmap(run), donate_argnums=0)
 
-    def env_run(rs, u):
+    def env_run(carry, u, key):
         # what _step does with the robot: a step, the reset it computes at every step, and
-        # the select between them
+        # the select between them; only the robot's part of the run state goes in and out,
+        # so no copy of the rest (traces, trial lengths) is timed
         def one(carry, u):
             es, obs, failures = carry
             force = protocol.level_to_force(jnp.where(u < 0.5, -1.0, 1.0), params)
-            nobs, nes, _, fell, _ = env.step(rs.key, es, force, params)
+            nobs, nes, _, fell, _ = env.step(key, es, force, params)
             failures = failures + fell.astype(jnp.int32)
-            r_obs, r_es = env.reset(protocol._reset_key(rs.key, failures), params)
+            r_obs, r_es = env.reset(protocol._reset_key(key, failures), params)
             nes = jax.tree.map(lambda a, b: jnp.where(fell, a, b), r_es, nes)
             return (nes, jnp.where(fell, r_obs, nobs), failures), None
 
-        (es, obs, failures), _ = jax.lax.scan(one, (rs.env_state, rs.obs, rs.failures), u)
-        return rs._replace(env_state=es, obs=obs, failures=failures)
+        return jax.lax.scan(one, carry, u)[0]
 
     def copy(tree):
         return jax.tree.map(jnp.copy, tree)
@@ -384,7 +385,8 @@ def profile_block(n_seeds: int, seed: int = 0, repeats: int = 3,
         return best
 
     whole = {name: best_of(steps_fn(v), state, us) for name, v in variants.items()}
-    whole["env_only"] = best_of(jax.jit(jax.vmap(env_run)), state, us)
+    whole["env_only"] = best_of(jax.jit(jax.vmap(env_run), donate_argnums=0),
+                                (state.env_state, state.obs, state.failures), us, state.key)
     whole["make_runner_chunk"] = best_of(runner.chunk, state,
                                          jnp.asarray(warm_blocks, jnp.int32))
 

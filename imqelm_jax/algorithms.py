@@ -1,7 +1,8 @@
 """The registry of learning algorithms the protocol can run.
 
 An algorithm is a module of pure, unbatched functions (``init, act, act_greedy, observe,
-store, solve, on_failure``, optionally ``begin_chunk``) plus a frozen config dataclass with
+on_failure``; optionally ``store`` and ``solve``, a block's buffer write and closed-form
+solve, and ``begin_chunk``) plus a frozen config dataclass with
 a ``solve_every`` field (the protocol's block size). Each IM learner and its plain-RL
 ablation are one module with one switch (``intrinsic``):
 

@@ -416,17 +416,6 @@ def observe(state: IMQELMState, obs, action, r_ex, next_obs, terminal, active,
     return new, info, None
 
 
-def store(state: IMQELMState, block, cfg: IMQELMConfig) -> IMQELMState:
-    """Nothing to store: the recursive solve has already taken every sample."""
-    del block, cfg
-    return state
-
-
-def solve(state: IMQELMState, key, active, cfg: IMQELMConfig) -> IMQELMState:
-    del key, active, cfg
-    return state
-
-
 def on_failure(state: IMQELMState, active, cfg: IMQELMConfig) -> IMQELMState:
     """Ends the trial; with ``reinit_when_stuck``, re-draws both ELMs when the latest
     trials all lasted about as long."""

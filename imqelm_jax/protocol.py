@@ -232,6 +232,11 @@ def _chunk(rs: RunState, chunk_index: chex.Array, cfg: Config, params,
     uniforms = jax.random.uniform(jax.random.fold_in(ck, 0), (n_solves, a_cfg.solve_every))
     solve_keys = jax.random.split(jax.random.fold_in(ck, 1), n_solves)
 
+    # an online learner (every update inside observe) has neither a buffer to store
+    # nor a block solve
+    store = getattr(agent_lib, "store", None)
+    solve = getattr(agent_lib, "solve", None)
+
     def block(rs, xs):
         us, sk = xs
 
@@ -240,8 +245,11 @@ def _chunk(rs: RunState, chunk_index: chex.Array, cfg: Config, params,
             return rs, record
 
         rs, records = jax.lax.scan(one, rs, us)
-        ag = agent_lib.store(rs.agent, records, a_cfg)
-        ag = agent_lib.solve(ag, sk, ~rs.done, a_cfg)
+        ag = rs.agent
+        if store is not None:
+            ag = store(ag, records, a_cfg)
+        if solve is not None:
+            ag = solve(ag, sk, ~rs.done, a_cfg)
         return rs._replace(agent=ag), None
 
     begin = getattr(agent_lib, "begin_chunk", None)
