@@ -95,9 +95,6 @@ class Agent:
     """The closed-form learner's state for one run, and its per-step updates."""
 
     def __init__(self, cfg, hidden: Hidden, rng: np.random.Generator | None = None):
-        if cfg.q_form != "advantage":
-            raise NotImplementedError("the NumPy reference implements q_form='advantage' "
-                                      "(imqelm.py's default) only")
         self.cfg = cfg
         self.rng = np.random.default_rng(0) if rng is None else rng
         self.levels = np.asarray(cfg.force_levels, np.float64)

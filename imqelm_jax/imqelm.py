@@ -1,26 +1,32 @@
 """IM-Q-ELM, the paper's learner: Q-learning whose two extreme learning machines are
-solved in closed form, for one unbatched run (the protocol batches it).
+solved in closed form, for one unbatched run (the protocol batches it). ``docs/paper.md``
+maps each equation here and says why each choice was made; ``docs/learning.md`` measures
+them.
 
 * S: the scaled observation ``x = [theta, theta_dot, x, x_dot] / obs_scale``.
 * The action ELM Net(4, n, 1): ``u(s) = h_a(x) . beta_a``, fixed random hidden layer
-  ``h_a``; its output, plus exploration noise while learning, rounded to the nearest level
-  of the action set A (``force_levels``, fractions of the robot's maximum force), is the
-  force. ``force_levels = (-1, 1)`` is bang-bang; a fine grid is a continuous force.
-* The evaluation ELM Net(5, n, 2): hidden features ``h_q(x, a)`` of the state and the
-  force level, two outputs V and F, ``Q(s, a) = V(s, a) + a F(s, a)``: V the evaluation
-  (eqs. 2, 9), F the evaluation's sensitivity to the driving force, so that the greedy
-  direction of eq. 8 is readable from F.
+  ``h_a``; its output, plus Gaussian exploration noise while learning, rounded to the
+  nearest level of the action set A (``force_levels``, fractions of the robot's maximum
+  force), is the force: p(s, a) of §3.1. ``(-1, 1)`` is bang-bang; a fine grid a
+  continuous force.
+* The evaluation ELM Net(5, n, 2): hidden features ``h_q(x, abar(s))`` of the state and
+  the behaviour policy's mean force ``abar(s)`` (:func:`mean_level`), two outputs V and F,
+  ``Q(s, a) = V + (a - abar(s)) F``: V the evaluation of the state under the policy (eqs.
+  2, 9), F the evaluation's slope in the driving force, which the exploration noise alone
+  identifies (the centring on abar keeps it apart from V).
 * Intrinsic reward (eqs. 1, 6): ``H = (1 - e^(-lam V)) / (1 + e^(-lam V))`` on the
-  evaluation ``V(t) = max_a Q(s_{t+1}, a)`` of the state reached, ``R = xi H + eta r``.
-* Evaluation ELM (eqs. 4, 5, 7): its output weights are the ridge-regularised
-  least-squares fit of ``Q(s_t, a_t)`` to the eq. 7 targets
-  ``Q + kappa [R + gamma max_a' Q(s_{t+1}, a') - Q]`` over the samples seen, old samples
-  down-weighted by the forgetting factor ``critic_forgetting`` (the targets move), computed
-  by its exact recursive form (OS-ELM / recursive least squares, :func:`elm.rls_update_one`),
-  one rank-one update a step: no gradient, no inner loop.
-* Action ELM: its output weights are the same kind of fit of ``u(s_t)`` to the improved
-  action read off the evaluation ELM, ``a*(s_t) = argmax_a Q(s_t, a)`` over the candidate
-  forces A (eq. 8), with its own forgetting factor.
+  evaluation V(t) of the state reached, ``R = xi H + eta r``; a fall's evaluation is
+  ``fall_scale`` times eq. 2's ``-1 / (1 - gamma)``.
+* Evaluation ELM's output weights (eqs. 4, 5, 7): ``critic = "lstd"`` (default) the LSTD
+  fixed point of the backup over the transitions seen (Bradtke & Barto 1996), old ones
+  down-weighted by ``critic_forgetting``, kept as A^-1 and b and updated by
+  Sherman-Morrison, the weights moved by kappa toward ``A^-1 b``; ``"rls"`` the recursive
+  least-squares (OS-ELM) fit to eq. 7's targets ``Q + kappa [R + gamma V' - Q]``.
+* Action ELM's output weights: the recursive least-squares fit of ``u(s_t)`` to the
+  improved action read off the updated evaluation ELM (eq. 8): ``u + actor_step F``
+  (``actor_target = "gradient"``), or ``argmax_a Q(s_t, a)`` over A (``"greedy"``).
+* One rank-one update of each a step, no gradient, no inner loop; with ``mirror`` a second
+  for the mirrored transition ``(-s, -a, r, -s')``.
 * Stalled learning: both ELMs re-drawn (new random hidden layers, output weights back to
   their prior) when the last ``stuck_history`` trials all lasted about as long
   (``stuck_diff``), the ELM reading of §4.1's "weight value and threshold value were reset".
@@ -83,7 +89,9 @@ class IMQELMConfig:
     # the force level enters h_q as gain * level (0: the hidden layer sees the state only,
     # and the force enters through the (a - abar) F term)
     action_input_gain: float = 0.0
-    q_head: str = "value_force"  # fixed: Q = V + a F (kept as a field for the export)
+    # the export's name for the evaluation ELM's two outputs: its Q = V + a F differs from
+    # V + (a - abar) F by a constant in a at each state, so the greedy force is the same
+    q_head: str = "value_force"
     # --- action set A (fractions of max_force) and exploration ---
     force_levels: tuple[float, ...] = (-1.0, 1.0)
     behaviour: str = "actor"  # fixed: the action ELM acts (kept for the export)
@@ -107,12 +115,6 @@ class IMQELMConfig:
     # fixed point of the eq. 4 backup over the samples (recursive LSTD, Bradtke & Barto 1996)
     critic: str = "lstd"
     actor_forgetting: float = 0.999
-    # the action the evaluation ELM is fitted at: "applied" (the force level taken) or
-    # "actor" (the action ELM's continuous output, as in Si & Wang's ADHDP)
-    critic_action: str = "applied"
-    # "advantage": Q(s, a) = V + (a - abar(s)) F, the hidden layer fed abar(s), the
-    # policy's mean force; "value_force": Q = V + a F at h_q(s, a)
-    q_form: str = "advantage"
     actor_target: str = "gradient"  # "gradient": u + actor_step F; "greedy": argmax_a Q
     actor_step: float = 1.0
     actor_clip: float = 2.0  # |u*| <= this
@@ -170,9 +172,7 @@ def validate(cfg: IMQELMConfig, prefix: str = "agent.") -> IMQELMConfig:
     _check_number(p + "ridge", cfg.ridge, 0.0, 1e6, lo_open=True)
     _check_number(p + "critic_forgetting", cfg.critic_forgetting, 0.0, 1.0, lo_open=True)
     _check_number(p + "actor_forgetting", cfg.actor_forgetting, 0.0, 1.0, lo_open=True)
-    _check_choice(p + "critic_action", cfg.critic_action, ("applied", "actor"))
     _check_choice(p + "critic", cfg.critic, ("rls", "lstd"))
-    _check_choice(p + "q_form", cfg.q_form, ("advantage", "value_force"))
     _check_choice(p + "actor_target", cfg.actor_target, ("gradient", "greedy"))
     _check_choice(p + "bootstrap", cfg.bootstrap, ("mean", "max"))
     _check_int(p + "noise_hold", cfg.noise_hold, 1, 1_000_000)
@@ -264,16 +264,6 @@ def q_beta(vec, k: int):
     return jnp.stack([vec[:k], vec[k:]], axis=1)
 
 
-def q_value(q: elm.ELM, obs, level, cfg: IMQELMConfig):
-    """Q(s, a) = V + a F at one force level."""
-    return jnp.sum(phi(q_features(q, obs, level, cfg), level) * q_vector(q.beta))
-
-
-def q_values(q: elm.ELM, obs, cfg: IMQELMConfig):
-    """Q(s, a) for every level of A, shape (n_actions,)."""
-    return jax.vmap(lambda lv: q_value(q, obs, lv, cfg))(_levels(cfg))
-
-
 def actor_output(actor: elm.ELM, obs, cfg: IMQELMConfig):
     """The action ELM's output u(s) (unclipped)."""
     return jnp.sum(elm.features(actor, _scale(obs, cfg), cfg.activation) * actor.beta[:, 0])
@@ -334,19 +324,12 @@ def _learn(state: IMQELMState, obs, level, r_ex, next_obs, terminal, cfg: IMQELM
     levels = _levels(cfg)
     k = cfg.n_hidden + 1
     vec = q_vector(state.q.beta)
-    if cfg.q_form == "advantage":
-        abar = mean_level(actor_output(state.actor, obs, cfg), state.sigma, cfg)
-        h_s = q_features(state.q, obs, abar, cfg)
-        x_sa = phi(h_s, cfg.f_scale * (level - abar))
-        v_prev = jnp.sum(h_s * state.q.beta[:, 0])
-        v_n, f_n, abar_n = evaluation(state.q, state.actor, state.sigma, next_obs, cfg)
-        v_boot = v_n if cfg.bootstrap == "mean" else v_n + jnp.max((levels - abar_n) * f_n)
-    else:
-        if cfg.critic_action == "actor":
-            level = jnp.clip(actor_output(state.actor, obs, cfg), -1.0, 1.0)
-        x_sa = phi(q_features(state.q, obs, level, cfg), level)
-        v_prev = jnp.max(q_values(state.q, obs, cfg))
-        v_boot = jnp.max(q_values(state.q, next_obs, cfg))
+    abar = mean_level(actor_output(state.actor, obs, cfg), state.sigma, cfg)
+    h_s = q_features(state.q, obs, abar, cfg)
+    x_sa = phi(h_s, cfg.f_scale * (level - abar))
+    v_prev = jnp.sum(h_s * state.q.beta[:, 0])
+    v_n, f_n, abar_n = evaluation(state.q, state.actor, state.sigma, next_obs, cfg)
+    v_boot = v_n if cfg.bootstrap == "mean" else v_n + jnp.max((levels - abar_n) * f_n)
     q_sa = jnp.sum(x_sa * vec)
     v_fall = cfg.fall_scale * motivation.fallen_value(cfg.gamma)
     v_next = jnp.where(terminal, v_fall, v_boot)
@@ -360,8 +343,7 @@ def _learn(state: IMQELMState, obs, level, r_ex, next_obs, terminal, cfg: IMQELM
     else:
         # LSTD: A = sum phi (phi - gamma phi')^T + ridge I, b = sum phi R; A^-1 (p) by
         # Sherman-Morrison, b in beta; Q's weights move by kappa toward A^-1 b
-        x_next = jnp.zeros_like(x_sa) if cfg.q_form != "advantage" else phi(
-            q_features(state.q, next_obs, abar_n, cfg), jnp.zeros(()))
+        x_next = phi(q_features(state.q, next_obs, abar_n, cfg), jnp.zeros(()))
         x_next = jnp.where(terminal, 0.0, x_next)
         r_eff = big_r + jnp.where(terminal, cfg.gamma * v_fall, 0.0)
         inv = state.q_rls.p / cfg.critic_forgetting
@@ -376,14 +358,11 @@ def _learn(state: IMQELMState, obs, level, r_ex, next_obs, terminal, cfg: IMQELM
     # the improved action at s_t, read off the updated evaluation ELM (eq. 8)
     h_a = elm.features(state.actor, _scale(obs, cfg), cfg.activation)
     u_now = jnp.sum(h_a * state.actor.beta[:, 0])
-    if cfg.q_form == "advantage":
-        _, f_s, abar = evaluation(q, state.actor, state.sigma, obs, cfg)
-        if cfg.actor_target == "gradient":
-            a_star = u_now + cfg.actor_step * f_s
-        else:
-            a_star = levels[jnp.argmax((levels - abar) * f_s)]
+    _, f_s, abar = evaluation(q, state.actor, state.sigma, obs, cfg)
+    if cfg.actor_target == "gradient":
+        a_star = u_now + cfg.actor_step * f_s
     else:
-        a_star = levels[jnp.argmax(q_values(q, obs, cfg))]
+        a_star = levels[jnp.argmax((levels - abar) * f_s)]
     a_star = jnp.clip(a_star, -cfg.actor_clip, cfg.actor_clip)
     a_rls = elm.rls_update_one(state.actor_rls, h_a, a_star[None], cfg.actor_forgetting)
     actor = state.actor._replace(beta=a_rls.beta)

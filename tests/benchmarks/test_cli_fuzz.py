@@ -44,9 +44,8 @@ AGENT_CLASSES = (("im-q-elm", IMQELMConfig), ("im-q-discrete", C.AgentConfig),
 #: the allowed values of the string fields
 CHOICES = {"activation": C.ACTIVATIONS, "solver": C.SOLVERS, "q_head": C.Q_HEADS,
            "behaviour": ("q", "actor"), "reward": ("failure", "band"),
-           "critic": ("rls", "lstd"), "q_form": ("advantage", "value_force"),
-           "actor_target": ("gradient", "greedy"), "bootstrap": ("mean", "max"),
-           "critic_action": ("applied", "actor")}
+           "critic": ("rls", "lstd"),
+           "actor_target": ("gradient", "greedy"), "bootstrap": ("mean", "max")}
 BOOL_WORDS = ("1", "true", "yes", "on", "0", "false", "no", "off")
 ALGOS = (*C.algo_names(), sweep.PPO)
 
