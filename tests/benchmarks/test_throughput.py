@@ -84,6 +84,7 @@ def test_the_paper_learner_is_always_first():
     assert throughput._ref_seeds([256]) == 256
 
 
+@pytest.mark.slow  # runs the whole benchmark: minute-long on 2 cores
 def test_the_profile_splits_a_block():
     p = throughput.profile_block(8, repeats=1, warm_blocks=1)
     parts = p["parts_s"]
@@ -106,6 +107,7 @@ def test_bad_arguments_exit_2(args, capsys):
     assert "error:" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # runs the whole benchmark: minute-long on 2 cores
 def test_several_host_devices_add_a_sharded_row(tmp_path, unpinned_env):
     import subprocess
     import sys

@@ -91,6 +91,7 @@ def test_a_full_disk_writing_the_ppo_json(tmp_path, monkeypatch, full_disk, caps
     _no_temporary_files(tmp_path)
 
 
+@pytest.mark.slow  # runs the whole benchmark: minute-long on 2 cores
 def test_a_throughput_json_that_cannot_be_written(tmp_path, capsys):
     # a folder in the file's place: the rename fails, as any failed write would
     path = tmp_path / "throughput.json"
@@ -104,6 +105,7 @@ def test_a_throughput_json_that_cannot_be_written(tmp_path, capsys):
     _no_temporary_files(tmp_path)
 
 
+@pytest.mark.slow  # runs the whole benchmark: minute-long on 2 cores
 def test_multihost_runs_that_cannot_be_written(tmp_path, unpinned_env):
     # one process of one; a folder in the runs file's place makes its write fail
     out = tmp_path / "mh"
