@@ -90,6 +90,11 @@ class IMQELMConfig:
     # nearly linear there, and V cannot be peaked at the upright: the fit then sees no
     # action gap; docs/learning.md)
     obs_scale: tuple[float, float, float, float] = (0.025, 0.25, 0.25, 0.25)
+    # the action ELM's own input scale (empty: obs_scale). A balancing force is nearly
+    # linear in the state; at the evaluation ELM's narrow scale the actor's random units
+    # saturate a few degrees off upright, and the least-squares projection of the LQR
+    # onto a random 8-unit draw balances in about half of the draws (docs/learning.md)
+    actor_obs_scale: tuple[float, ...] = ()
     # the force level enters h_q as gain * level (0: the hidden layer sees the state only,
     # and the force enters through the (a - abar) F term)
     action_input_gain: float = 0.0
@@ -136,7 +141,17 @@ class IMQELMConfig:
     # ... and all of them shorter than this: a run whose trials last long is learning, and
     # its ELMs are kept even when those trials are alike
     stuck_max_len: int = 1_000_000_000
-    solve_every: int = 64  # the protocol's block length (the solves are per step)
+    # "recursive": one rank-one closed-form update of each ELM a step (above);
+    # "window": no per-step update; at the end of every block of solve_every steps both
+    # ELMs are solved in batch form over a replay window of the latest ``window``
+    # transitions (mirrored too with ``mirror``): the evaluation ELM at the LSTD fixed
+    # point of the current policy, the action ELM by the ridge solve toward the improved
+    # actions, ``window_iters`` times (least-squares policy iteration, Lagoudakis & Parr
+    # 2003). The transitions outlive a re-draw: a new draw is solved on them at once.
+    solver: str = "recursive"
+    window: int = 2048
+    window_iters: int = 1
+    solve_every: int = 64  # the protocol's block length
 
     @property
     def n_actions(self) -> int:
@@ -164,6 +179,10 @@ def validate(cfg: IMQELMConfig, prefix: str = "agent.") -> IMQELMConfig:
     _check_tuple(p + "obs_scale", cfg.obs_scale, OBS_SIZE, OBS_SIZE)
     for i, s in enumerate(cfg.obs_scale):
         _check_number(f"{p}obs_scale[{i}]", s, 0.0, 1e6, lo_open=True)
+    if cfg.actor_obs_scale:
+        _check_tuple(p + "actor_obs_scale", cfg.actor_obs_scale, OBS_SIZE, OBS_SIZE)
+        for i, s in enumerate(cfg.actor_obs_scale):
+            _check_number(f"{p}actor_obs_scale[{i}]", s, 0.0, 1e6, lo_open=True)
     _check_number(p + "action_input_gain", cfg.action_input_gain, 0.0, 100.0)
     _check_choice(p + "q_head", cfg.q_head, ("value_force",))
     _check_tuple(p + "force_levels", cfg.force_levels, 2, 64)
@@ -196,6 +215,9 @@ def validate(cfg: IMQELMConfig, prefix: str = "agent.") -> IMQELMConfig:
     _check_int(p + "stuck_diff", cfg.stuck_diff, 0, 1_000_000)
     _check_int(p + "stuck_max_len", cfg.stuck_max_len, 1, 1_000_000_000)
     _check_int(p + "solve_every", cfg.solve_every, 1, 1_000_000)
+    _check_choice(p + "solver", cfg.solver, ("recursive", "window"))
+    _check_int(p + "window", cfg.window, 1, 1_000_000)
+    _check_int(p + "window_iters", cfg.window_iters, 1, 100)
     if not isinstance(cfg.force_levels, tuple) or len(set(cfg.force_levels)) < 2:
         raise ConfigError(f"{p}force_levels must hold at least 2 distinct levels, "
                           f"got {cfg.force_levels!r}")
@@ -212,6 +234,27 @@ class IMQELMState(NamedTuple):
     sigma: chex.Array  # the exploration noise's std now
     lengths: chex.Array  # (stuck_history,) int32 latest trials' lengths, oldest first
     key: chex.PRNGKey  # for the re-draws
+    buf: Window | None = None  # the replay window (solver "window" only)
+
+
+class Window(NamedTuple):
+    """The latest transitions ``(s, a, r, s', fell)``, a ring of ``window`` rows."""
+
+    obs: chex.Array  # (W, 4)
+    level: chex.Array  # (W,) applied force level
+    r_ex: chex.Array  # (W,)
+    next_obs: chex.Array  # (W, 4)
+    terminal: chex.Array  # (W,) bool
+    valid: chex.Array  # (W,) bool: the row holds a transition
+    ptr: chex.Array  # int32: the next row to write
+
+
+def _window(cfg: IMQELMConfig) -> Window:
+    w, f32 = cfg.window, jnp.float32
+    return Window(obs=jnp.zeros((w, OBS_SIZE), f32), level=jnp.zeros((w,), f32),
+                  r_ex=jnp.zeros((w,), f32), next_obs=jnp.zeros((w, OBS_SIZE), f32),
+                  terminal=jnp.zeros((w,), bool), valid=jnp.zeros((w,), bool),
+                  ptr=jnp.zeros((), jnp.int32))
 
 
 def _draw(key: chex.PRNGKey, cfg: IMQELMConfig):
@@ -236,13 +279,18 @@ def init(key: chex.PRNGKey, cfg: IMQELMConfig) -> IMQELMState:
     return IMQELMState(q=q, actor=actor, q_rls=q_rls, actor_rls=a_rls,
                        trial_t=jnp.zeros((), jnp.int32), t=jnp.zeros((), jnp.int32),
                        sigma=jnp.asarray(cfg.actor_noise, jnp.float32),
-                       lengths=jnp.zeros((cfg.stuck_history,), jnp.int32), key=kr)
+                       lengths=jnp.zeros((cfg.stuck_history,), jnp.int32), key=kr,
+                       buf=_window(cfg) if cfg.solver == "window" else None)
 
 
 # ------------------------------------------------------------------ evaluation and policy
 
 def _scale(obs, cfg: IMQELMConfig):
     return obs / jnp.asarray(cfg.obs_scale, jnp.float32)
+
+
+def _actor_scale(obs, cfg: IMQELMConfig):
+    return obs / jnp.asarray(cfg.actor_obs_scale or cfg.obs_scale, jnp.float32)
 
 
 def _levels(cfg: IMQELMConfig):
@@ -271,7 +319,8 @@ def q_beta(vec, k: int):
 
 def actor_output(actor: elm.ELM, obs, cfg: IMQELMConfig):
     """The action ELM's output u(s) (unclipped)."""
-    return jnp.sum(elm.features(actor, _scale(obs, cfg), cfg.activation) * actor.beta[:, 0])
+    return jnp.sum(elm.features(actor, _actor_scale(obs, cfg), cfg.activation)
+                   * actor.beta[:, 0])
 
 
 def _nearest(u, cfg: IMQELMConfig):
@@ -322,6 +371,15 @@ def evaluation(q: elm.ELM, actor: elm.ELM, sigma, obs, cfg: IMQELMConfig):
     return out[0], cfg.f_scale * out[1], abar
 
 
+def _reward(v_next, v_prev, r_ex, cfg: IMQELMConfig):
+    """(H, R): eq. 1 on the evaluation ``v_next`` of the state reached, eq. 6's R."""
+    h = motivation.orientation(v_next, cfg.lam)
+    h_in = h
+    if cfg.im_form == "potential":  # a fall's potential is H of its value, like any state
+        h_in = cfg.gamma * h - motivation.orientation(v_prev, cfg.lam)
+    return h, motivation.reward(h_in, r_ex, cfg.effective_xi, cfg.eta)
+
+
 def _learn(state: IMQELMState, obs, level, r_ex, next_obs, terminal, cfg: IMQELMConfig):
     """One recursive closed-form solve of each ELM for the transition ``(s, a, r, s')``
     (``level`` the applied force level). Returns the updated state (learned parts only)
@@ -338,11 +396,7 @@ def _learn(state: IMQELMState, obs, level, r_ex, next_obs, terminal, cfg: IMQELM
     q_sa = jnp.sum(x_sa * vec)
     v_fall = cfg.fall_scale * motivation.fallen_value(cfg.gamma)
     v_next = jnp.where(terminal, v_fall, v_boot)
-    h = motivation.orientation(v_next, cfg.lam)
-    h_in = h
-    if cfg.im_form == "potential":  # a fall's potential is H of its value, like any state
-        h_in = cfg.gamma * h - motivation.orientation(v_prev, cfg.lam)
-    big_r = motivation.reward(h_in, r_ex, cfg.effective_xi, cfg.eta)
+    h, big_r = _reward(v_next, v_prev, r_ex, cfg)
     if cfg.critic == "rls":
         # eq. 7 (with eq. 6's R); the bootstrap after a fall is the fallen robot's value
         y = q_sa + cfg.kappa * (big_r + cfg.gamma * v_next - q_sa)
@@ -364,7 +418,7 @@ def _learn(state: IMQELMState, obs, level, r_ex, next_obs, terminal, cfg: IMQELM
         q = state.q._replace(beta=q_beta(vec + cfg.kappa * (inv @ b - vec), k))
 
     # the improved action at s_t, read off the updated evaluation ELM (eq. 8)
-    h_a = elm.features(state.actor, _scale(obs, cfg), cfg.activation)
+    h_a = elm.features(state.actor, _actor_scale(obs, cfg), cfg.activation)
     u_now = jnp.sum(h_a * state.actor.beta[:, 0])
     _, f_s, abar = evaluation(q, state.actor, state.sigma, obs, cfg)
     if cfg.actor_target == "gradient":
@@ -388,6 +442,8 @@ def observe(state: IMQELMState, obs, action, r_ex, next_obs, terminal, active,
     fore-aft symmetry makes as real as the first."""
     f32 = jnp.float32
     level = _levels(cfg)[action]
+    if cfg.solver == "window":
+        return _observe_only(state, obs, level, r_ex, next_obs, terminal, active, cfg)
     new, diag = _learn(state, obs, level, r_ex, next_obs, terminal, cfg)
     if cfg.mirror:
         new, _ = _learn(new, -obs, -level, r_ex, -next_obs, terminal, cfg)
@@ -401,6 +457,121 @@ def observe(state: IMQELMState, obs, action, r_ex, next_obs, terminal, active,
     info = StepInfo(v=v_next.astype(f32), h=h.astype(f32), big_r=big_r.astype(f32),
                     td=td.astype(f32), r_in=motivation.internal_error(u_now, a_star).astype(f32))
     return new, info, None
+
+
+def _observe_only(state: IMQELMState, obs, level, r_ex, next_obs, terminal, active,
+                  cfg: IMQELMConfig):
+    """``solver = "window"``: the step's diagnostics (as :func:`_learn` reports them, from
+    the ELMs as they are) and the transition, for :func:`store`; no update."""
+    f32 = jnp.float32
+    v_prev, f_s, _ = evaluation(state.q, state.actor, state.sigma, obs, cfg)
+    v_n, _, _ = evaluation(state.q, state.actor, state.sigma, next_obs, cfg)
+    v_next = jnp.where(terminal, cfg.fall_scale * motivation.fallen_value(cfg.gamma), v_n)
+    h, big_r = _reward(v_next, v_prev, r_ex, cfg)
+    u_now = actor_output(state.actor, obs, cfg)
+    a_star = jnp.clip(u_now + cfg.actor_step * f_s, -cfg.actor_clip, cfg.actor_clip)
+    new = state._replace(trial_t=state.trial_t + 1, t=state.t + 1)
+    new = jax.tree.map(lambda a, b: jnp.where(active, a, b), new, state)
+    info = StepInfo(v=v_next.astype(f32), h=h.astype(f32), big_r=big_r.astype(f32),
+                    td=motivation.td_error(r_ex, v_next, v_prev, cfg.gamma).astype(f32),
+                    r_in=motivation.internal_error(u_now, a_star).astype(f32))
+    record = (obs.astype(f32), level.astype(f32), jnp.asarray(r_ex, f32),
+              next_obs.astype(f32), jnp.asarray(terminal, bool), jnp.asarray(active, bool))
+    return new, info, record
+
+
+def store(state: IMQELMState, block, cfg: IMQELMConfig) -> IMQELMState:
+    """``solver = "window"``: a block of :func:`observe` records ``(s, a, r, s', fell,
+    active)``, each (solve_every, ...), its active steps written into the ring (a run that
+    is done writes nothing). The recursive solver has learned them already: nothing to
+    do."""
+    if cfg.solver != "window":
+        return state
+    obs, level, r_ex, next_obs, terminal, active = block
+    buf, w = state.buf, cfg.window
+    count = jnp.cumsum(active.astype(jnp.int32))
+    # the i-th active step goes to row ptr + i (mod W); an inactive one to row W, dropped;
+    # of a block longer than the ring, only the latest W active steps are written
+    n = count[-1]
+    keep = active & (count > n - w)
+    rows = jnp.where(keep, (buf.ptr + count - 1) % w, w).astype(jnp.int32)
+    put = lambda a, v: a.at[rows].set(v, mode="drop")  # noqa: E731
+    buf = Window(obs=put(buf.obs, obs), level=put(buf.level, level), r_ex=put(buf.r_ex, r_ex),
+                 next_obs=put(buf.next_obs, next_obs), terminal=put(buf.terminal, terminal),
+                 valid=put(buf.valid, jnp.ones_like(active)),
+                 ptr=((buf.ptr + n) % w).astype(jnp.int32))
+    return state._replace(buf=buf)
+
+
+def _gram(x, y, w):
+    """``sum_i w_i x_i y_i^T`` as a broadcast multiply and sum (not a ``dot``, so that a
+    run's result does not depend on the batch beside it, as in :func:`elm.features`)."""
+    return jnp.sum((w[:, None] * x)[:, :, None] * y[:, None, :], axis=0)
+
+
+def _window_rows(buf: Window, cfg: IMQELMConfig):
+    rows = (buf.obs, buf.level, buf.r_ex, buf.next_obs, buf.terminal,
+            buf.valid.astype(jnp.float32))
+    if not cfg.mirror:
+        return rows
+    obs, level, r_ex, next_obs, terminal, w = rows
+    return (jnp.concatenate([obs, -obs]), jnp.concatenate([level, -level]),
+            jnp.concatenate([r_ex, r_ex]), jnp.concatenate([next_obs, -next_obs]),
+            jnp.concatenate([terminal, terminal]), jnp.concatenate([w, w]))
+
+
+def _window_iteration(state: IMQELMState, rows, cfg: IMQELMConfig) -> IMQELMState:
+    """One sweep of least-squares policy iteration over the window: the evaluation ELM's
+    output weights moved by kappa toward the batch LSTD fixed point of the current policy
+    (eqs. 4, 5, 7), then the action ELM's by the ridge-regularised Moore-Penrose solve
+    toward the improved actions ``u + actor_step F`` read off it (eq. 8), with the prior
+    pulling toward the weights it had."""
+    obs, level, r_ex, next_obs, terminal, w = rows
+    k = cfg.n_hidden + 1
+    q, actor, sigma = state.q, state.actor, state.sigma
+    vec = q_vector(q.beta)
+    ev = jax.vmap(lambda o: evaluation(q, actor, sigma, o, cfg))
+    v_s, _, abar = ev(obs)
+    v_n, _, abar_n = ev(next_obs)
+    h_s = jax.vmap(lambda o, a: q_features(q, o, a, cfg))(obs, abar)
+    x_sa = phi(h_s, cfg.f_scale * (level - abar))
+    x_next = phi(jax.vmap(lambda o, a: q_features(q, o, a, cfg))(next_obs, abar_n),
+                 jnp.zeros_like(abar_n))
+    x_next = jnp.where(terminal[:, None], 0.0, x_next)
+    v_fall = cfg.fall_scale * motivation.fallen_value(cfg.gamma)
+    v_next = jnp.where(terminal, v_fall, v_n)
+    _, big_r = _reward(v_next, v_s, r_ex, cfg)
+    r_eff = big_r + jnp.where(terminal, cfg.gamma * v_fall, 0.0)
+    a_mat = _gram(x_sa, x_sa - cfg.gamma * x_next, w) + cfg.ridge * jnp.eye(2 * k)
+    b = jnp.sum((w * r_eff)[:, None] * x_sa, axis=0)
+    fixed = jnp.linalg.solve(a_mat, b)
+    q = q._replace(beta=q_beta(vec + cfg.kappa * (fixed - vec), k))
+
+    h_a = jax.vmap(lambda o: elm.features(actor, _actor_scale(o, cfg), cfg.activation))(obs)
+    beta_a = actor.beta[:, 0]
+    u = jnp.sum(h_a * beta_a, axis=1)
+    f_s = jax.vmap(lambda o: evaluation(q, actor, sigma, o, cfg)[1])(obs)
+    target = jnp.clip(u + cfg.actor_step * f_s, -cfg.actor_clip, cfg.actor_clip)
+    gram = _gram(h_a, h_a, w) + cfg.ridge * jnp.eye(k)
+    rhs = jnp.sum((w * target)[:, None] * h_a, axis=0) + cfg.ridge * beta_a
+    beta_a = jnp.linalg.solve(gram, rhs)[:, None]
+    return state._replace(q=q, actor=actor._replace(beta=beta_a))
+
+
+def solve(state: IMQELMState, key, active, cfg: IMQELMConfig) -> IMQELMState:
+    """``solver = "window"``: ``window_iters`` sweeps of :func:`_window_iteration` over the
+    replay window (where ``active`` and the result is finite). The recursive solver has
+    solved already: nothing to do."""
+    del key
+    if cfg.solver != "window":
+        return state
+    rows = _window_rows(state.buf, cfg)
+    new = state
+    for _ in range(cfg.window_iters):
+        new = _window_iteration(new, rows, cfg)
+    finite = jnp.all(jnp.isfinite(new.q.beta)) & jnp.all(jnp.isfinite(new.actor.beta))
+    ok = active & finite & cfg.learn & jnp.any(state.buf.valid)
+    return jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, state)
 
 
 def end_trial(state: IMQELMState, active, cfg: IMQELMConfig) -> IMQELMState:

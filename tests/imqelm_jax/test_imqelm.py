@@ -151,7 +151,8 @@ def test_redraw_when_stuck_gives_new_hidden_layers():
                                          ("actor_noise", -1.0), ("force_levels", (1.0,)),
                                          ("critic_forgetting", 0.0), ("noise_hold", 0),
                                          ("learn", "yes"), ("fall_scale", -1.0),
-                                         ("im_form", "shaped")])
+                                         ("im_form", "shaped"), ("solver", "lsq"),
+                                         ("window", 0), ("window_iters", 0)])
 def test_bad_config_names_the_field(field, value):
     with pytest.raises(C.ConfigError, match=f"agent.{field}"):
         imqelm.validate(_cfg(**{field: value}))
@@ -191,3 +192,105 @@ def test_runs_in_the_protocol_and_random_search_learns_nothing():
             np.testing.assert_array_equal(np.asarray(end.agent.q.beta), 0.0)
         else:
             assert not np.allclose(np.asarray(end.agent.q.beta), 0.0)
+
+
+def test_actor_obs_scale_is_the_action_elms_own_input_scale():
+    """With actor_obs_scale the action ELM sees obs / actor_obs_scale (the evaluation ELM
+    still obs / obs_scale); empty means obs_scale."""
+    wide = (0.1, 1.0, 1.0, 1.0)
+    a, b = _cfg(), _cfg(actor_obs_scale=wide)
+    st = imqelm.init(jax.random.PRNGKey(3), a)
+    s = jnp.asarray([0.03, -0.2, 0.1, 0.05], jnp.float32)
+    same = s * jnp.asarray(a.obs_scale) / jnp.asarray(wide)
+    np.testing.assert_allclose(imqelm.actor_output(st.actor, s, b),
+                               imqelm.actor_output(st.actor, same, a), rtol=1e-5)
+    np.testing.assert_array_equal(imqelm.q_features(st.q, s, jnp.asarray(0.0), a),
+                                  imqelm.q_features(st.q, s, jnp.asarray(0.0), b))
+    for bad in ((0.1, 1.0), (0.1, 1.0, 1.0, 0.0)):
+        with pytest.raises(C.ConfigError, match="agent.actor_obs_scale"):
+            imqelm.validate(_cfg(actor_obs_scale=bad))
+
+
+def _window_cfg(**kw):
+    return _cfg(solver="window", window=8, solve_every=4, **kw)
+
+
+def test_window_store_is_a_ring_of_the_latest_transitions():
+    cfg = _window_cfg()
+    st = imqelm.init(jax.random.PRNGKey(0), cfg)
+    f32 = jnp.float32
+
+    def block(start, n, active=True):
+        i = jnp.arange(start, start + n, dtype=f32)
+        return (jnp.stack([i] * 4, 1), i, -i, jnp.stack([i + 0.5] * 4, 1),
+                jnp.zeros(n, bool), jnp.full(n, active))
+
+    for start in (0, 4, 8):
+        st = imqelm.store(st, block(start, 4), cfg)
+    # 12 rows through a ring of 8: rows 0-3 hold 8-11, rows 4-7 hold 4-7
+    np.testing.assert_array_equal(st.buf.level, [8, 9, 10, 11, 4, 5, 6, 7])
+    assert int(st.buf.ptr) == 4 and bool(np.all(st.buf.valid))
+    # a run that is done writes nothing; a partly active block only its active steps
+    done = imqelm.store(st, block(12, 4, active=False), cfg)
+    for a, b in zip(jax.tree.leaves(done), jax.tree.leaves(st), strict=True):
+        np.testing.assert_array_equal(a, b)
+    part = block(12, 4)
+    part = part[:5] + (jnp.asarray([True, True, False, False]),)
+    st = imqelm.store(st, part, cfg)
+    np.testing.assert_array_equal(st.buf.level, [8, 9, 10, 11, 12, 13, 6, 7])
+    assert int(st.buf.ptr) == 6
+    fresh = imqelm.store(imqelm.init(jax.random.PRNGKey(0), cfg), block(0, 4), cfg)
+    np.testing.assert_array_equal(fresh.buf.valid, [True] * 4 + [False] * 4)
+    # the recursive solver stores nothing and has no window
+    rec = imqelm.init(jax.random.PRNGKey(0), _cfg())
+    assert rec.buf is None and imqelm.store(rec, block(0, 4), _cfg()) is rec
+
+
+def test_window_solve_is_the_batch_lstd_fixed_point_of_the_recursive_form():
+    """Batch and recursive forms agree: with the policy held fixed (actor_step 0, no noise,
+    kappa 1, no forgetting), one window solve over the transitions equals the recursive
+    LSTD after the same transitions one at a time; the action ELM keeps its weights."""
+    common = dict(critic="lstd", kappa=1.0, critic_forgetting=1.0, intrinsic=False,
+                  mirror=False, actor_noise=0.0, ridge=1.0, actor_forgetting=1.0,
+                  actor_step=0.0)
+    rec_cfg = _cfg(**common)
+    win_cfg = _cfg(solver="window", window=64, solve_every=40, **common)
+    rec = imqelm.init(jax.random.PRNGKey(1), rec_cfg)
+    win = imqelm.init(jax.random.PRNGKey(1), win_cfg)
+    rng = np.random.default_rng(1)
+    records = []
+    for i in range(40):
+        s = jnp.asarray(rng.uniform(-0.05, 0.05, 4), jnp.float32)
+        s2 = s + jnp.asarray(rng.uniform(-0.01, 0.01, 4), jnp.float32)
+        idx, _ = imqelm.act(rec, s, jnp.asarray(0.5), rec_cfg)
+        r = jnp.asarray(float(rng.integers(-1, 1)), jnp.float32)
+        fell = jnp.asarray(i == 17)
+        rec, _, _ = imqelm.observe(rec, s, idx, r, s2, fell, jnp.asarray(True), rec_cfg)
+        win, info, record = imqelm.observe(win, s, idx, r, s2, fell, jnp.asarray(True), win_cfg)
+        assert np.isfinite(float(info.v))
+        records.append(record)
+    np.testing.assert_array_equal(win.q.beta, 0.0)  # nothing learned before the solve
+    block = jax.tree.map(lambda *a: jnp.stack(a), *records)
+    win = imqelm.solve(imqelm.store(win, block, win_cfg), jax.random.PRNGKey(0),
+                       jnp.asarray(True), win_cfg)
+    np.testing.assert_allclose(win.q.beta, rec.q.beta, rtol=1e-2, atol=1e-3)
+    np.testing.assert_allclose(win.actor.beta, rec.actor.beta, rtol=1e-4, atol=1e-5)
+    # inactive: nothing moves
+    again = imqelm.solve(win, jax.random.PRNGKey(0), jnp.asarray(False), win_cfg)
+    for a, b in zip(jax.tree.leaves(again), jax.tree.leaves(win), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_window_solver_runs_in_the_protocol_and_learns():
+    cfg = C.preset("paper")
+    cfg = replace(cfg, agent=replace(cfg.agent, solver="window", window=256, solve_every=32),
+                  protocol=replace(cfg.protocol, success_steps=200, max_failures=5,
+                                   chunk_steps=256, trace_steps=32, max_steps=4096))
+    c = C.validate(cfg)
+    keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(0), i))(jnp.arange(8))
+    runner = protocol.make_runner(c, devices=1)
+    start = runner.init(keys)
+    end = protocol.run_batch(runner, keys)
+    assert bool(np.all(np.asarray(end.done))) and np.all(np.asarray(end.nonfinite) == 0)
+    assert np.all(np.asarray(end.agent.buf.valid).any(axis=1))
+    assert not np.allclose(np.asarray(end.agent.q.beta), np.asarray(start.agent.q.beta))
