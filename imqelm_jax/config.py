@@ -240,6 +240,10 @@ _ENV_POSITIVE = {
     "J_theta": 1e4, "J_phi": 1e4, "J_w": 1e4,
 }
 
+#: ... and those with a lower bound above 0: a sampling time under a microsecond makes any
+#: evaluation horizon an astronomical number of steps (a denormal one, an infinite one)
+ENV_MIN = {"dt": 1e-6}
+
 
 def env_param_names(env: str) -> set[str]:
     """The parameters of ``env`` that can be overridden: the static ones (``substeps``, a
@@ -262,7 +266,9 @@ def validate_env_overrides(env: str, overrides, known) -> None:
         if name not in known:
             raise ConfigError(f"unknown {env} parameter {name!r}; known: "
                               f"{', '.join(sorted(known))}")
-        if name in _ENV_POSITIVE:
+        if name in ENV_MIN:
+            _check_number(f"env.{name}", value, ENV_MIN[name], _ENV_POSITIVE[name])
+        elif name in _ENV_POSITIVE:
             _check_number(f"env.{name}", value, 0.0, _ENV_POSITIVE[name], lo_open=True)
         else:
             _check_number(f"env.{name}", value, 0.0, 1e6)
@@ -369,8 +375,8 @@ def _coerce(key: str, value: Any, like: Any) -> Any:
             return int(value)
         if isinstance(like, float):
             return float(value)
-        if isinstance(like, tuple):
-            return tuple(float(v) for v in value.split(","))
+        if isinstance(like, tuple):  # "" is the empty tuple
+            return tuple(float(v) for v in value.split(",")) if value.strip() else ()
     except ValueError:
         raise ConfigError(f"{key} must be a {type(like).__name__}, got {value!r}") from None
     return value

@@ -179,7 +179,7 @@ def validate(cfg: IMQELMConfig, prefix: str = "agent.") -> IMQELMConfig:
     _check_tuple(p + "obs_scale", cfg.obs_scale, OBS_SIZE, OBS_SIZE)
     for i, s in enumerate(cfg.obs_scale):
         _check_number(f"{p}obs_scale[{i}]", s, 0.0, 1e6, lo_open=True)
-    if cfg.actor_obs_scale:
+    if cfg.actor_obs_scale != ():  # () means obs_scale
         _check_tuple(p + "actor_obs_scale", cfg.actor_obs_scale, OBS_SIZE, OBS_SIZE)
         for i, s in enumerate(cfg.actor_obs_scale):
             _check_number(f"{p}actor_obs_scale[{i}]", s, 0.0, 1e6, lo_open=True)

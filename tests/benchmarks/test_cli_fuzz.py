@@ -405,7 +405,9 @@ def test_env_parameters_inside_their_range_are_accepted(data, out):
     env = data.draw(st.sampled_from(envs.names()), label="env")
     name = data.draw(st.sampled_from(sorted(C.env_param_names(env))), label="name")
     hi = C._ENV_POSITIVE.get(name, 1e6)
-    value = data.draw(st.floats(0.0, hi, exclude_min=name in C._ENV_POSITIVE), label="value")
+    lo = C.ENV_MIN.get(name, 0.0)
+    value = data.draw(st.floats(lo, hi, exclude_min=name in C._ENV_POSITIVE and lo == 0.0),
+                      label="value")
     doc = _accepted(["--env", env, "--env-set", f"{name}={value!r}", "--algos", "q-discrete",
                      "--out", out])
     # JSON has no inf: the summary writes it as null
