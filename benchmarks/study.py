@@ -35,34 +35,50 @@ _XI05 = {"agent.xi": 0.5, "agent.lam": 1.0}
 _FROZEN = {"agent.lr_initial": 0.0, "agent.lr_final": 0.0, "agent.lr_decrement": 0.0}
 #: the closed-form learner without learning: its output weights keep their random draw
 _NO_LEARN = {"agent.learn": False}
+#: the paper preset's defaults before session 6 (bang-bang, one input scale, 3 trials within
+#: 100 steps, xi 2)
+_PREVIOUS = {"agent.force_levels": "-1,1", "agent.actor_obs_scale": "",
+             "agent.stuck_history": 3, "agent.stuck_diff": 100, "agent.xi": 2.0}
 _EVERY_FALL = {"agent.reinit_when_stuck": True, "agent.stuck_diff": 1_000_000,
                "agent.stuck_max_len": 1_000_000_000}
 VARIANTS: dict[str, tuple[str, dict, dict]] = {
-    "paper": ("the paper preset: IM-Q-ELM solved in closed form (action ELM Net(4,8,1), "
-              "evaluation ELM Net(5,8,2) Q = V + (a - abar) F, fixed random hidden layers, "
-              "recursive least squares with forgetting, imqelm_jax/imqelm.py defaults)", {}, {}),
+    "paper": ("the paper preset: IM-Q-ELM solved in closed form (action ELM Net(4,8,1) at "
+              "its own input scale, evaluation ELM Net(5,8,2) Q = V + (a - abar) F, fixed "
+              "random hidden layers, recursive least squares with forgetting, 21 force "
+              "levels, re-drawn when the last 2 trials lie within 200 steps; "
+              "imqelm_jax/imqelm.py defaults)", {}, {}),
+    "paper-previous": ("the paper preset as it was before (session 6): bang-bang force, the "
+                       "action ELM at the evaluation ELM's input scale, re-drawn when the last "
+                       "3 trials lie within 100 steps, xi 2", _PREVIOUS, {}),
+    "paper-bang-bang": ("bang-bang force at the limit (levels -1, +1) instead of 21 levels",
+                        {"agent.force_levels": "-1,1"}, {}),
+    "paper-narrow-actor": ("the action ELM at the evaluation ELM's input scale (0.025 rad, "
+                           "0.25 rad/s, 0.25 m, 0.25 m/s) instead of its own wider one",
+                           {"agent.actor_obs_scale": ""}, {}),
+    "paper-stuck-3": ("re-drawn when the last 3 trials lie within 100 steps (not 2 within "
+                      "200)", {"agent.stuck_history": 3, "agent.stuck_diff": 100}, {}),
+    "paper-xi-2": ("IM weight xi 2 (gamma + xi lam / 2 = 1.11: the evaluation has no finite "
+                   "fixed point where H is linear)", {"agent.xi": 2.0}, {}),
+    "paper-window": ("both ELMs solved in batch form every 64 steps over a replay window of "
+                     "2048 transitions (least-squares policy iteration), not recursively "
+                     "each step", {"agent.solver": "window"}, {}),
     "paper-no-restart": ("the paper preset without re-drawing (one random hidden layer per "
                          "run)", {"agent.reinit_when_stuck": False}, {}),
     "paper-no-mirror": ("without the mirrored transition (-s, -a, r, -s')",
                         {"agent.mirror": False}, {}),
     "paper-rls": ("the evaluation ELM by regression on eq. 7's targets (RLS) instead of "
                   "LSTD", {"agent.critic": "rls"}, {}),
-    "paper-wide-scale": ("inputs scaled by Si & Wang's 12 deg, 120 deg/s, 2.4 m, 1.5 m/s "
-                         "(the hidden units nearly linear where the robot balances)",
-                         {"agent.obs_scale": "0.2094,2.094,2.4,1.5"}, {}),
+    "paper-wide-scale": ("the evaluation ELM's inputs scaled by Si & Wang's 12 deg, 120 deg/s, "
+                         "2.4 m, 1.5 m/s (its hidden units nearly linear where the robot "
+                         "balances)", {"agent.obs_scale": "0.2094,2.094,2.4,1.5"}, {}),
     "paper-no-noise-decay": ("exploration noise 0.5 throughout (no decay per fall)",
                              {"agent.noise_decay": 1.0}, {}),
     "paper-fall-eq2": ("a fall valued as eq. 2's -1/(1 - gamma) (fall_scale 1)",
                        {"agent.fall_scale": 1.0}, {}),
-    "paper-stuck-6": ("re-drawn when the last 6 trials (not 3) lie within 100 steps",
-                      {"agent.stuck_history": 6}, {}),
-    "paper-greedy-actor": ("the action ELM fitted to argmax_a Q (bang-bang targets), not to "
+    "paper-greedy-actor": ("the action ELM fitted to argmax_a Q over the levels, not to "
                            "the gradient step", {"agent.actor_target": "greedy"}, {}),
     "paper-bootstrap-max": ("eq. 5's max_a Q(s', a) as the bootstrap (not V under the "
                             "policy)", {"agent.bootstrap": "max"}, {}),
-    "paper-continuous": ("21 force levels in [-1, 1] (a continuous force) instead of "
-                         "bang-bang", {"agent.force_levels": ",".join(
-                             f"{x / 10:g}" for x in range(-10, 11))}, {}),
     "control-no-learning": ("control: the paper preset without learning (output weights "
                             "keep their random draw; the re-draw rule alone)", _NO_LEARN, {}),
     "control-random-search": ("control: no learning, both ELMs re-drawn after every fall "

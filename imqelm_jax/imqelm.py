@@ -69,9 +69,12 @@ class IMQELMConfig:
     kappa: float = 0.92
     # --- eqs. 1, 6: R = xi H + eta r_ex (the paper gives no values) ---
     intrinsic: bool = True  # False: the plain-RL ablation (xi ignored)
-    xi: float = 2.0
+    # where H is linear (H ~ lam V / 2) the intrinsic term adds xi lam / 2 to the discount
+    # of the evaluation (V = eta r + (gamma + xi lam / 2) V' + ...): xi 0.5, lam 0.25 keep
+    # it at 0.92; at 0.985 and above runs were measured to lock into falling (docs/paper.md)
+    xi: float = 0.5
     eta: float = 1.0
-    lam: float = 0.25  # measured on seeds 0-95 of both robots (docs/paper.md)
+    lam: float = 0.25  # measured on seeds 0-95 (docs/paper.md)
     # "paper": R = xi H(V(s')) + eta r (eq. 6 as written); "potential": the intrinsic term
     # as a shaping potential, R = xi (gamma H(V(s')) - H(V(s))) + eta r (Ng et al. 1999:
     # it cannot change which policy is optimal; a measured alternative, docs/learning.md)
@@ -94,7 +97,7 @@ class IMQELMConfig:
     # linear in the state; at the evaluation ELM's narrow scale the actor's random units
     # saturate a few degrees off upright, and the least-squares projection of the LQR
     # onto a random 8-unit draw balances in about half of the draws (docs/learning.md)
-    actor_obs_scale: tuple[float, ...] = ()
+    actor_obs_scale: tuple[float, ...] = (0.1, 1.0, 1.0, 1.0)
     # the force level enters h_q as gain * level (0: the hidden layer sees the state only,
     # and the force enters through the (a - abar) F term)
     action_input_gain: float = 0.0
@@ -102,7 +105,9 @@ class IMQELMConfig:
     # V + (a - abar) F by a constant in a at each state, so the greedy force is the same
     q_head: str = "value_force"
     # --- action set A (fractions of max_force) and exploration ---
-    force_levels: tuple[float, ...] = (-1.0, 1.0)
+    # 21 levels from -1 to 1 (a continuous force in 0.1 steps of the limit): against
+    # bang-bang, a tenth of the chatter and fewer falls (docs/learning.md)
+    force_levels: tuple[float, ...] = tuple(round(0.1 * i, 1) for i in range(-10, 11))
     behaviour: str = "actor"  # fixed: the action ELM acts (kept for the export)
     actor_noise: float = 0.5  # std of Gaussian noise on u(s) while learning, at the start
     noise_decay: float = 0.97  # multiplies the noise std after each fall
@@ -136,8 +141,8 @@ class IMQELMConfig:
     learn: bool = True
     # --- re-draw when learning stalls ---
     reinit_when_stuck: bool = True
-    stuck_history: int = 3
-    stuck_diff: int = 100
+    stuck_history: int = 2
+    stuck_diff: int = 200
     # ... and all of them shorter than this: a run whose trials last long is learning, and
     # its ELMs are kept even when those trials are alike
     stuck_max_len: int = 1_000_000_000

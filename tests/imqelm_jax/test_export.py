@@ -108,7 +108,10 @@ def test_files_and_format(exported, sweep_dir):
     assert p["algorithm"] == "im-q-discrete" and p["seed"] == 0
     assert doc["max_force_N"] == 2.0 and doc["env"]["dt"] == 0.01
     assert doc["policy"] == "q_greedy" and doc["q_head"] == "value_force"
+    # im-q-discrete's config has no actor_obs_scale: the action ELM's is obs_scale
+    assert doc["actor_obs_scale"] == doc["obs_scale"]
     with np.load(exported / "controller.npz") as z:
+        np.testing.assert_array_equal(z["actor_obs_scale"], np.float32(doc["obs_scale"]))
         np.testing.assert_array_equal(z["q_w"], np.asarray(doc["q"]["w"], np.float32))
         np.testing.assert_array_equal(z["actor_beta"],
                                       np.asarray(doc["actor"]["beta"], np.float32))
@@ -407,3 +410,168 @@ def test_actor_policy_numpy_c_jax(exported, sweep_dir, tmp_path):
     np.testing.assert_array_equal(np_f[~tie], jax_f[~tie])
     np.testing.assert_allclose(c_f[~tie], np_f[~tie], rtol=1e-4)
     assert len(np.unique(np_f)) >= 2
+
+
+# ------------------------------------------------------------------ actor_obs_scale
+
+#: the action ELM's own input divisors, different from obs_scale (the evaluation ELM's)
+WIDE = (0.1, 1.0, 1.0, 1.0)
+LEVELS5 = (-1.0, -0.5, 0.0, 0.5, 1.0)
+
+
+@pytest.fixture(scope="module")
+def imqelm_results(sweep_dir, tmp_path_factory):
+    """A results folder of ``im-q-elm`` (``imqelm.IMQELMConfig``) whose action ELM has its
+    own input scale: the fixture sweep's robot, and two runs of untrained weights from
+    ``imqelm.init`` (the evaluation ELM's output weights random), written the way
+    ``benchmarks.sweep`` writes them; no training, so it is fast."""
+    from imqelm_jax import imqelm
+
+    base = json.loads((sweep_dir / "results.json").read_text())
+    cfg = C.Config(algo="im-q-elm", agent=imqelm.IMQELMConfig(actor_obs_scale=WIDE,
+                                                               force_levels=LEVELS5))
+    assert cfg.agent.obs_scale != WIDE
+    rng = np.random.default_rng(0)
+    runs = {k: [] for k in X.ELM_ARRAYS}
+    for r in range(2):
+        st = imqelm.init(jax.random.PRNGKey(10 + r), cfg.agent)
+        for net in ("q", "actor"):
+            for f in ("w", "b", "beta"):
+                runs[f"{net}_{f}"].append(np.asarray(getattr(getattr(st, net), f)))
+        runs["q_beta"][-1] = rng.normal(0, 1, runs["q_beta"][-1].shape).astype(np.float32)
+    runs = {k: np.stack(v) for k, v in runs.items()}
+    runs.update(success=np.ones(2, bool), failures=np.asarray([3, 5]),
+                steps=np.asarray([400, 500]))
+    out = tmp_path_factory.mktemp("imqelm_results")
+    doc = {**base, "configs": {"im-q-elm": C.to_dict(cfg)}, "algorithms": {"im-q-elm": {}}}
+    (out / "results.json").write_text(json.dumps(doc))
+    np.savez(out / "runs_im-q-elm.npz", **runs)
+    return out, cfg
+
+
+def _imqelm_policy(results_dir, cfg, run):
+    from imqelm_jax import imqelm
+
+    with np.load(results_dir / "runs_im-q-elm.npz") as d:
+        q = elm.ELM(*(jnp.asarray(d[f"q_{f}"][run]) for f in ("w", "b", "beta")))
+        a = elm.ELM(*(jnp.asarray(d[f"actor_{f}"][run]) for f in ("w", "b", "beta")))
+    return imqelm.init(jax.random.PRNGKey(0), cfg.agent)._replace(q=q, actor=a)
+
+
+def _imqelm_forces(st, agent_cfg, obs, max_force):
+    from imqelm_jax import imqelm
+
+    return np.asarray(jax.vmap(lambda o: imqelm.act_greedy(st, o, agent_cfg))(obs)) * max_force
+
+
+def _no_tie(ctl, obs):
+    """States whose action ELM output is not half-way between two levels."""
+    u = np.asarray([ctl.actor_level(o) for o in obs])
+    d = np.sort(np.abs(u[:, None] - ctl.force_levels[None, :]), axis=1)
+    return d[:, 1] - d[:, 0] > 1e-4
+
+
+def test_actor_obs_scale_exported_numpy_c_jax(imqelm_results, tmp_path):
+    """An ``im-q-elm`` run with ``actor_obs_scale`` != ``obs_scale``: the export carries
+    the action ELM's own scale (JSON, npz, C), and the NumPy controller and the compiled
+    header take ``imqelm.act_greedy``'s action."""
+    src, cfg = imqelm_results
+    out = tmp_path / "export"  # not "ctl": _compile writes its program there
+    assert X.main(["--from", str(src), "--algo", "im-q-elm", "--run", "1",
+                   "--out", str(out)]) == 0
+    doc = json.loads((out / "controller.json").read_text())
+    assert doc["actor_obs_scale"] == list(WIDE)
+    assert doc["obs_scale"] == list(cfg.agent.obs_scale)
+    assert doc["policy"] == "actor_nearest" and doc["force_levels"] == list(LEVELS5)
+    with np.load(out / "controller.npz") as z:
+        np.testing.assert_array_equal(z["actor_obs_scale"], np.float32(WIDE))
+    assert "imqelm_actor_obs_scale[4]" in (out / "controller.h").read_text()
+    ctl = nc.load(out)
+    np.testing.assert_array_equal(ctl.actor_obs_scale, np.float32(WIDE))
+    st = _imqelm_policy(src, cfg, 1)
+    obs = _obs(128, 13)
+    mf = doc["max_force_N"]
+    jax_f = _imqelm_forces(st, cfg.agent, obs, mf)
+    np_f = np.asarray([ctl.force(o) for o in obs], np.float32)
+    ok = _no_tie(ctl, obs)
+    assert ok.sum() >= 120
+    np.testing.assert_array_equal(np_f[ok], jax_f[ok])
+    got = _compile(out, tmp_path)(obs)
+    np.testing.assert_allclose(got[:, -1], [ctl.actor_level(o) for o in obs],
+                               rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(got[ok, 0], np_f[ok], rtol=1e-6)
+    assert len(np.unique(np_f)) >= 3
+    # the scale matters on these states: the action ELM on obs_scale acts otherwise
+    import dataclasses
+
+    old_f = _imqelm_forces(st, dataclasses.replace(cfg.agent, actor_obs_scale=()), obs, mf)
+    assert np.sum(old_f != jax_f) >= 10
+
+
+def test_document_without_actor_obs_scale_loads_as_before(imqelm_results, exported,
+                                                          tmp_path):
+    """A file written before ``actor_obs_scale``: the action ELM uses ``obs_scale`` (the
+    NumPy controller and the C header made from it), as ``imqelm`` with the field empty."""
+    import dataclasses
+
+    src, cfg = imqelm_results
+    doc = X.build(json.loads((src / "results.json").read_text()),
+                  X.load_runs(src, "im-q-elm"), "im-q-elm", 0, str(src))
+    del doc["actor_obs_scale"]
+    d = tmp_path / "old"
+    d.mkdir()
+    (d / "controller.json").write_text(json.dumps(doc))
+    (d / "controller.h").write_text(X.c_header(doc))
+    ctl = nc.load(d)
+    np.testing.assert_array_equal(ctl.actor_obs_scale, ctl.obs_scale)
+    old_cfg = dataclasses.replace(cfg.agent, actor_obs_scale=())
+    obs = _obs(96, 17)
+    jax_f = _imqelm_forces(_imqelm_policy(src, cfg, 0), old_cfg, obs, doc["max_force_N"])
+    np_f = np.asarray([ctl.force(o) for o in obs], np.float32)
+    ok = _no_tie(ctl, obs)
+    np.testing.assert_array_equal(np_f[ok], jax_f[ok])
+    np.testing.assert_allclose(_compile(d, tmp_path)(obs)[ok, 0], np_f[ok], rtol=1e-6)
+    # and an old im-q-discrete export (actor_obs_scale equal to obs_scale anyway)
+    old = json.loads((exported / "controller.json").read_text())
+    del old["actor_obs_scale"]
+    e = tmp_path / "old_discrete"
+    e.mkdir()
+    (e / "controller.json").write_text(json.dumps(old))
+    a, b = nc.load(e), nc.load(exported)
+    assert [a.force(o) for o in obs] == [b.force(o) for o in obs]
+    assert [a.actor_level(o) for o in obs] == [b.actor_level(o) for o in obs]
+
+
+def test_results_without_actor_obs_scale_field(imqelm_results, tmp_path, capsys):
+    """An agent config from before the field (absent) or with it empty exports the
+    action ELM with ``obs_scale``; a malformed one is refused in one line."""
+    src, _ = imqelm_results
+    dst = tmp_path / "src"
+    shutil.copytree(src, dst)
+    doc = json.loads((dst / "results.json").read_text())
+    for value in (None, []):
+        agent_cfg = doc["configs"]["im-q-elm"]["agent"]
+        if value is None:
+            del agent_cfg["actor_obs_scale"]
+        else:
+            agent_cfg["actor_obs_scale"] = value
+        (dst / "results.json").write_text(json.dumps(doc))
+        out = tmp_path / f"o{value is None}"
+        assert X.main(["--from", str(dst), "--algo", "im-q-elm", "--out", str(out)]) == 0
+        exp = json.loads((out / "controller.json").read_text())
+        assert exp["actor_obs_scale"] == exp["obs_scale"]
+        assert "imqelm_actor_obs_scale" in (out / "controller.h").read_text()
+    doc["configs"]["im-q-elm"]["agent"]["actor_obs_scale"] = [0.1, 1.0]
+    (dst / "results.json").write_text(json.dumps(doc))
+    err = _err(capsys, ["--from", str(dst), "--algo", "im-q-elm", "--out",
+                        str(tmp_path / "bad")])
+    assert "results.json" in err and "actor_obs_scale" in err
+    assert not (tmp_path / "bad").exists()
+
+
+def test_loader_rejects_a_malformed_actor_obs_scale(exported, tmp_path):
+    doc = json.loads((exported / "controller.json").read_text())
+    doc["actor_obs_scale"] = [1.0, 2.0]
+    (tmp_path / "controller.json").write_text(json.dumps(doc))
+    with pytest.raises(nc.FormatError, match="actor_obs_scale must hold 4 numbers"):
+        nc.load(tmp_path)

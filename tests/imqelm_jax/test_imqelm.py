@@ -118,12 +118,16 @@ def test_a_fall_is_valued_fall_scale_times_eq_2():
 
 
 def test_mean_level_is_the_expected_force_of_the_noisy_policy():
-    cfg = _cfg(actor_noise=0.5)
     u, sigma = 0.3, jnp.asarray(0.5)
     z = np.random.default_rng(0).normal(size=200_000) * 0.5
-    empirical = np.where(u + z >= 0, 1.0, -1.0).mean()
-    np.testing.assert_allclose(imqelm.mean_level(jnp.asarray(u), sigma, cfg), empirical, atol=0.01)
-    assert float(imqelm.mean_level(jnp.asarray(0.3), sigma, _cfg(actor_noise=0.0))) == 1.0
+    for levels in ((-1.0, 1.0), imqelm.IMQELMConfig().force_levels):
+        cfg = _cfg(actor_noise=0.5, force_levels=levels)
+        lv = np.asarray(levels)
+        nearest = lv[np.argmin(np.abs(lv[None, :] - (u + z)[:, None]), axis=1)]
+        np.testing.assert_allclose(imqelm.mean_level(jnp.asarray(u), sigma, cfg),
+                                   nearest.mean(), atol=0.01)
+    bang = _cfg(actor_noise=0.0, force_levels=(-1.0, 1.0))
+    assert float(imqelm.mean_level(jnp.asarray(0.3), sigma, bang)) == 1.0
 
 
 def test_greedy_controller_rounds_the_action_elm_to_a_level():
@@ -198,7 +202,7 @@ def test_actor_obs_scale_is_the_action_elms_own_input_scale():
     """With actor_obs_scale the action ELM sees obs / actor_obs_scale (the evaluation ELM
     still obs / obs_scale); empty means obs_scale."""
     wide = (0.1, 1.0, 1.0, 1.0)
-    a, b = _cfg(), _cfg(actor_obs_scale=wide)
+    a, b = _cfg(actor_obs_scale=()), _cfg(actor_obs_scale=wide)
     st = imqelm.init(jax.random.PRNGKey(3), a)
     s = jnp.asarray([0.03, -0.2, 0.1, 0.05], jnp.float32)
     same = s * jnp.asarray(a.obs_scale) / jnp.asarray(wide)
