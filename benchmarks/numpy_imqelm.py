@@ -9,7 +9,8 @@ write them -- a Python loop over steps, float64 arrays, no JAX in the loop. The 
 
 What it transcribes, per step, for ``imqelm.IMQELMConfig``'s defaults (the "paper" preset):
 
-* the action: the action ELM's output ``u(s)`` plus Gaussian noise of std ``sigma`` (the
+* the action: the action ELM's output ``u(s)`` (its input ``s / actor_obs_scale``, the
+  evaluation ELM's ``s / obs_scale``) plus Gaussian noise of std ``sigma`` (the
   protocol's uniform through the inverse normal CDF; with ``noise_hold > 1`` a normal drawn
   every ``noise_hold`` steps from the run's generator), rounded to the nearest force level;
 * the advantage form ``Q(s, a) = V + f_scale (a - abar(s)) F`` at the evaluation ELM's
@@ -100,7 +101,10 @@ class Agent:
         self.levels = np.asarray(cfg.force_levels, np.float64)
         self.sorted_levels = np.sort(self.levels)
         self.mids = 0.5 * (self.sorted_levels[1:] + self.sorted_levels[:-1])
-        self.scale = np.asarray(cfg.obs_scale, np.float64)
+        self.scale = np.asarray(cfg.obs_scale, np.float64)  # the evaluation ELM's input
+        # the action ELM's own (imqelm._actor_scale; empty: obs_scale)
+        self.actor_scale = np.asarray(getattr(cfg, "actor_obs_scale", ()) or cfg.obs_scale,
+                                      np.float64)
         self.k = cfg.n_hidden + 1
         self.xi = cfg.xi if cfg.intrinsic else 0.0
         self.v_fall = cfg.fall_scale * fallen_value(cfg.gamma)
@@ -125,7 +129,7 @@ class Agent:
 
     # --- the nets
     def actor_features(self, obs: np.ndarray) -> np.ndarray:
-        z = (obs / self.scale) @ self.w_a + self.b_a
+        z = (obs / self.actor_scale) @ self.w_a + self.b_a
         return np.append(activate(z, self.cfg.activation), 1.0)
 
     def q_features(self, obs: np.ndarray, level: float) -> np.ndarray:

@@ -11,9 +11,9 @@ Two kinds of controller: ``q_elm``, the Q reading's ELMs (``im-q-discrete``, ``q
 Writes into ``--out`` (a new folder; an existing one only with ``--force``):
 
 * ``controller.json``: format name, version and kind, the observation order and units,
-  every number the policy needs (obs_scale, force_levels, max_force in N, activation, the
-  network arrays as lists, ...), the robot's parameters (incl. dt) and provenance
-  (algorithm, run index, seed, success);
+  every number the policy needs (obs_scale, the action ELM's actor_obs_scale,
+  force_levels, max_force in N, activation, the network arrays as lists, ...), the
+  robot's parameters (incl. dt) and provenance (algorithm, run index, seed, success);
 * ``controller.npz``: the same network arrays, exactly;
 * ``controller.h``: a C header with the weights as ``static const float`` arrays and
   ``float imqelm_force(const float obs[4])`` returning newtons.
@@ -49,6 +49,10 @@ AC_NEEDED = RUN_FIELDS + AC_ARRAYS  # kind actor_critic
 #: the agent config fields the policy needs, per kind
 AGENT_FIELDS = ("obs_scale", "force_levels", "action_input_gain", "q_head", "activation",
                 "behaviour", "n_hidden")
+#: optional agent config fields (kind q_elm), with the value a config without them means:
+#: ``actor_obs_scale`` (``imqelm.IMQELMConfig``; empty: obs_scale) is absent from the
+#: configs of learners without it (im-q-discrete, ...) and of results written before it
+OPTIONAL_AGENT_FIELDS = {"actor_obs_scale": ()}
 AC_AGENT_FIELDS = ("obs_scale", "n_hidden")
 #: the actor-critic nets' g (``baselines.adhdp.bipolar``, fixed there, not a config field)
 AC_ACTIVATION = "bipolar_sigmoid"
@@ -264,6 +268,22 @@ def _provenance(results: dict, runs: dict, cfg: dict, algo: str, run: int,
     }
 
 
+def _actor_obs_scale(agent: dict, algo: str, source: str) -> list[float]:
+    """The action ELM's input divisors: the config's ``actor_obs_scale``, or its
+    ``obs_scale`` where that is empty or absent (``imqelm._actor_scale``)."""
+    where = f"{source}/results.json" if source else "results.json"
+    v = agent.get("actor_obs_scale", OPTIONAL_AGENT_FIELDS["actor_obs_scale"])
+    if v is None or (isinstance(v, (list, tuple)) and len(v) == 0):
+        v = agent["obs_scale"]
+    ok = (isinstance(v, (list, tuple)) and len(v) == 4
+          and all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                  and math.isfinite(x) and x > 0 for x in v))
+    if not ok:
+        raise ExportError(f"{where}: configs.{algo}.agent.actor_obs_scale is {v!r}, "
+                          "expected 4 positive numbers (or empty: obs_scale)")
+    return [float(x) for x in v]
+
+
 def build(results: dict, runs: dict, algo: str, run: int, source: str = "") -> dict:
     """The ``controller.json`` document of run ``run`` of ``algo``; its kind follows from
     the networks in ``runs``."""
@@ -280,6 +300,9 @@ def build(results: dict, runs: dict, algo: str, run: int, source: str = "") -> d
         "policy": "actor_nearest" if agent["behaviour"] == "actor" else "q_greedy",
         "obs": [{"name": n, "unit": u} for n, u in zip(OBS_NAMES, OBS_UNITS, strict=True)],
         "obs_scale": [float(v) for v in agent["obs_scale"]],
+        # the action ELM's own divisors, always written (resolved: obs_scale when the
+        # config leaves it empty); a reader of an older file without it uses obs_scale
+        "actor_obs_scale": _actor_obs_scale(agent, algo, source),
         "force_levels": [float(v) for v in agent["force_levels"]],
         "max_force_N": float(env["max_force"]),
         "action_input_gain": float(agent["action_input_gain"]),
@@ -389,6 +412,8 @@ def c_header(doc: dict) -> str:
     a = {k: np.asarray(v, np.float32) for k, v in doc["actor"].items()}
     n, na = q["b"].shape[0], a["b"].shape[0]
     levels = np.asarray(doc["force_levels"], np.float32)
+    # a document from before actor_obs_scale: the action ELM used obs_scale
+    actor_scale = np.asarray(doc.get("actor_obs_scale", doc["obs_scale"]), np.float32)
     lines = [
         *_c_preamble(doc, "kind q_elm (the Q reading's ELMs).", actor_critic=False),
         f"#define IMQELM_N_HIDDEN {n}",
@@ -400,13 +425,15 @@ def c_header(doc: dict) -> str:
         f"static const float imqelm_max_force = {_c(doc['max_force_N'])}; /* N */",
         f"static const float imqelm_dt = {_c(doc['env']['dt'])}; /* s */",
         f"static const float imqelm_action_input_gain = {_c(doc['action_input_gain'])};",
+        "/* the evaluation ELM's input divisors; the action ELM's are its own */",
         _c_array("imqelm_obs_scale", np.asarray(doc["obs_scale"], np.float32)).rstrip(),
+        _c_array("imqelm_actor_obs_scale", actor_scale).rstrip(),
         _c_array("imqelm_force_levels", levels).rstrip(),
         "/* evaluation ELM Net(5, n, 2): input [obs / obs_scale, gain * level] */",
         _c_array("imqelm_q_w", q["w"]).rstrip(),
         _c_array("imqelm_q_b", q["b"]).rstrip(),
         _c_array("imqelm_q_beta", q["beta"]).rstrip(),
-        "/* action ELM Net(4, n, 1): input obs / obs_scale */",
+        "/* action ELM Net(4, n, 1): input obs / actor_obs_scale */",
         _c_array("imqelm_actor_w", a["w"]).rstrip(),
         _c_array("imqelm_actor_b", a["b"]).rstrip(),
         _c_array("imqelm_actor_beta", a["beta"]).rstrip(),
@@ -444,7 +471,7 @@ def c_header(doc: dict) -> str:
         "    for (j = 0; j < IMQELM_N_ACTOR_HIDDEN; ++j) {",
         "        float z = 0.0f;",
         "        for (i = 0; i < 4; ++i)",
-        "            z += (obs[i] / imqelm_obs_scale[i]) * imqelm_actor_w[i][j];",
+        "            z += (obs[i] / imqelm_actor_obs_scale[i]) * imqelm_actor_w[i][j];",
         "        out += imqelm_activation(z + imqelm_actor_b[j]) * imqelm_actor_beta[j][0];",
         "    }",
         "    return out < -1.0f ? -1.0f : (out > 1.0f ? 1.0f : out);",
@@ -558,6 +585,8 @@ def write(out_dir, doc: dict, force: bool = False) -> list[Path]:
     else:
         arrays = {f"{net}_{f}": np.asarray(doc[net][f], np.float32)
                   for net in ("q", "actor") for f in ("w", "b", "beta")}
+        arrays["actor_obs_scale"] = np.asarray(doc.get("actor_obs_scale", doc["obs_scale"]),
+                                               np.float32)
     arrays["obs_scale"] = np.asarray(doc["obs_scale"], np.float32)
     arrays["force_levels"] = np.asarray(doc["force_levels"], np.float32)
     arrays["max_force_N"] = np.asarray(doc["max_force_N"], np.float32)

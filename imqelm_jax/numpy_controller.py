@@ -26,9 +26,12 @@ from pathlib import Path
 import numpy as np
 
 FORMAT = "imqelm-controller"
-FORMAT_VERSION = 2  # 2 added the required field "kind" (and kind "actor_critic")
-#: the versions this reader loads; a version-1 file has no "kind" and is a "q_elm" one
-SUPPORTED_VERSIONS = (1, 2)
+# 2 added the required field "kind" (and kind "actor_critic"); 3 the field
+# "actor_obs_scale" (kind q_elm), which a version-2 reader would ignore and so misread
+FORMAT_VERSION = 3
+#: the versions this reader loads; a version-1 file has no "kind" and is a "q_elm" one;
+#: version 1 and 2 files have no "actor_obs_scale" (the action ELM divides by obs_scale)
+SUPPORTED_VERSIONS = (1, 2, 3)
 KINDS = ("q_elm", "actor_critic")
 OBS_NAMES = ("theta", "theta_dot", "x", "x_dot")
 OBS_UNITS = ("rad", "rad/s", "m", "m/s")
@@ -78,10 +81,22 @@ class Controller:
     env: dict
     meta: dict
     kind: str = "q_elm"
+    # (4,) the action ELM's input divisors; None (a file from before the field): obs_scale
+    actor_obs_scale: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.actor_obs_scale is None:
+            object.__setattr__(self, "actor_obs_scale", self.obs_scale)
 
     def scaled(self, obs) -> np.ndarray:
+        """The evaluation ELM's input: ``obs / obs_scale``."""
         obs = np.asarray(obs, _F32).reshape(4)
         return (obs / self.obs_scale).astype(_F32)
+
+    def actor_scaled(self, obs) -> np.ndarray:
+        """The action ELM's input: ``obs / actor_obs_scale``."""
+        obs = np.asarray(obs, _F32).reshape(4)
+        return (obs / self.actor_obs_scale).astype(_F32)
 
     def q_values(self, obs) -> np.ndarray:
         """Q(s, a) for every level a of ``force_levels``, shape (A,)."""
@@ -98,7 +113,7 @@ class Controller:
 
     def actor_level(self, obs) -> float:
         """The action ELM's output, a force level clipped to [-1, 1]."""
-        h = features(self.actor_w, self.actor_b, self.scaled(obs), self.activation)
+        h = features(self.actor_w, self.actor_b, self.actor_scaled(obs), self.activation)
         return float(np.clip(np.sum(h * self.actor_beta[:, 0]), -1.0, 1.0))
 
     def level_index(self, obs) -> int:
@@ -253,9 +268,14 @@ def from_dict(doc: dict, arrays: dict | None = None,
         for k, shape in want.items():
             if arr[k].shape != shape:
                 raise FormatError(f"{where}: {k} has shape {arr[k].shape}, expected {shape}")
+        if doc["format_version"] >= 3 and "actor_obs_scale" not in doc:
+            raise FormatError(f"{where}: missing field 'actor_obs_scale' (required since "
+                              f"format_version 3)")
         ctl = Controller(
             policy=str(doc["policy"]),
             obs_scale=np.asarray(doc["obs_scale"], _F32),
+            # absent in files before version 3: the action ELM then used obs_scale
+            actor_obs_scale=np.asarray(doc.get("actor_obs_scale", doc["obs_scale"]), _F32),
             force_levels=np.asarray(doc["force_levels"], _F32),
             max_force=float(doc["max_force_N"]),
             action_input_gain=float(doc["action_input_gain"]),
@@ -274,6 +294,9 @@ def from_dict(doc: dict, arrays: dict | None = None,
     activate(np.zeros(1, _F32), ctl.activation)
     if ctl.obs_scale.shape != (4,) or ctl.force_levels.ndim != 1 or not len(ctl.force_levels):
         raise FormatError(f"{where}: obs_scale must hold 4 numbers and force_levels >= 1")
+    if ctl.actor_obs_scale.shape != (4,):
+        raise FormatError(f"{where}: actor_obs_scale must hold 4 numbers, got shape "
+                          f"{ctl.actor_obs_scale.shape}")
     return ctl
 
 

@@ -41,6 +41,10 @@ CONFIGS = {
     "plain-rl": {"intrinsic": False},
     "rls-critic-greedy-max": {"critic": "rls", "actor_target": "greedy", "bootstrap": "max"},
     "three-levels-no-mirror": {"force_levels": (-1.0, 0.0, 1.0), "mirror": False},
+    # the action ELM on its own, wider input scale (the evaluation ELM keeps obs_scale),
+    # and on obs_scale (empty), whatever the preset's default
+    "actor-obs-scale": {"actor_obs_scale": (0.1, 1.0, 1.0, 1.0)},
+    "actor-on-obs-scale": {"actor_obs_scale": ()},
 }
 
 
@@ -73,8 +77,11 @@ def test_update_matches_imqelm_observe(name, x64):
     assert np.max(np.abs(ag.q_vec)) > 0.1  # it learned something to compare
 
 
-def test_act_matches_imqelm_act():
-    cfg = I.IMQELMConfig(force_levels=(-1.0, -0.5, 0.0, 0.5, 1.0))
+@pytest.mark.parametrize("actor_obs_scale", [(), (0.1, 1.0, 1.0, 1.0)],
+                         ids=["obs-scale", "own-actor-scale"])
+def test_act_matches_imqelm_act(actor_obs_scale):
+    cfg = I.IMQELMConfig(force_levels=(-1.0, -0.5, 0.0, 0.5, 1.0),
+                         actor_obs_scale=actor_obs_scale)
     st = I.init(jax.random.PRNGKey(1), cfg)
     ag = N.Agent(cfg, _hidden(st))
     rng = np.random.default_rng(2)
@@ -100,7 +107,8 @@ def test_mean_level_matches():
 
 
 def test_a_stuck_run_redraws_both_elms():
-    cfg = I.IMQELMConfig()
+    # the rule's knobs pinned: the lengths below are chosen for them, not for the preset's
+    cfg = I.IMQELMConfig(stuck_history=3, stuck_diff=100)
     ag = N.Agent(cfg, N.draw(np.random.default_rng(0), cfg), np.random.default_rng(1))
     ag.observe(np.zeros(4), 0, -1.0, np.full(4, 0.01), False)
     before = ag.w_q.copy()
@@ -141,7 +149,9 @@ def test_a_short_protocol_run_is_a_function_of_its_seed():
 
 def test_protocol_limits_and_the_no_learning_control():
     proto = ProtocolConfig(max_failures=3)
-    r = N.run(100_000, seed=0, protocol=proto)
+    # the action ELM on obs_scale: it does not learn to balance in 4 trials (the preset's
+    # own actor_obs_scale mostly does, and would end the run by success instead)
+    r = N.run(100_000, seed=0, cfg=I.IMQELMConfig(actor_obs_scale=()), protocol=proto)
     assert r["done"] and not r["success"] and r["failures"] == 4
     # learn=False: the action ELM keeps its drawn weights (as random-search)
     cfg = I.IMQELMConfig(learn=False, reinit_when_stuck=False)
@@ -156,3 +166,23 @@ def test_module_imports_no_jax():
     code = ("import sys, benchmarks.numpy_imqelm; "
             "sys.exit(any(m == 'jax' or m.startswith(('jax.', 'jaxlib')) for m in sys.modules))")
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0
+
+
+def test_actor_obs_scale_is_the_action_elms_input():
+    """With ``actor_obs_scale`` the NumPy action ELM sees ``obs / actor_obs_scale``, as
+    ``imqelm.actor_output`` does, and the evaluation ELM still ``obs / obs_scale``."""
+    wide = (0.1, 1.0, 1.0, 1.0)
+    cfg = I.IMQELMConfig(actor_obs_scale=wide)
+    st = I.init(jax.random.PRNGKey(5), cfg)
+    ag = N.Agent(cfg, _hidden(st))
+    same = N.Agent(I.IMQELMConfig(actor_obs_scale=()), _hidden(st))
+    assert np.array_equal(ag.actor_scale, wide)
+    assert np.array_equal(ag.scale, cfg.obs_scale)
+    obs = np.random.default_rng(4).uniform(-1, 1, (64, 4)) * np.asarray(wide)
+    u_np = np.array([ag.actor_features(o) @ ag.a_beta for o in obs])
+    u_jax = np.asarray(jax.vmap(lambda o: I.actor_output(st.actor, o, cfg))(
+        jnp.asarray(obs, jnp.float32)))
+    np.testing.assert_allclose(u_np, u_jax, rtol=1e-4, atol=1e-5)
+    u_old = np.array([same.actor_features(o) @ same.a_beta for o in obs])
+    assert np.max(np.abs(u_old - u_np)) > 0.1  # the scale matters on these states
+    np.testing.assert_array_equal(ag.q_features(obs[0], 0.5), same.q_features(obs[0], 0.5))

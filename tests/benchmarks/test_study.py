@@ -17,7 +17,7 @@ def test_every_variant_is_a_valid_config_of_its_reading(name):
             section = cfg.agent if key.startswith("agent.") else cfg.protocol
             got = getattr(section, key.split(".", 1)[1])
             if isinstance(value, str) and isinstance(got, tuple):  # "a,b,c" for a tuple
-                value = tuple(float(v) for v in value.split(","))
+                value = tuple(float(v) for v in value.split(",")) if value else ()
             assert got == value
     assert C.for_algo(base, im).agent.intrinsic and not C.for_algo(base, plain).agent.intrinsic
     assert isinstance(env_over, dict)

@@ -95,7 +95,7 @@ def test_files_and_format(exported, sweep_dir):
     names = sorted(p.name for p in exported.iterdir())
     assert names == ["controller.h", "controller.json", "controller.npz"]
     doc = json.loads((exported / "controller.json").read_text())
-    assert doc["format"] == "imqelm-controller" and doc["format_version"] == 2
+    assert doc["format"] == "imqelm-controller" and doc["format_version"] == 3
     assert doc["kind"] == "q_elm"
     assert [o["name"] for o in doc["obs"]] == ["theta", "theta_dot", "x", "x_dot"]
     assert [o["unit"] for o in doc["obs"]] == ["rad", "rad/s", "m", "m/s"]
@@ -521,6 +521,11 @@ def test_document_without_actor_obs_scale_loads_as_before(imqelm_results, export
     d = tmp_path / "old"
     d.mkdir()
     (d / "controller.json").write_text(json.dumps(doc))
+    # version 3 requires the field; a version-2 file (before it) loads without
+    with pytest.raises(nc.FormatError, match="actor_obs_scale"):
+        nc.load(d)
+    doc["format_version"] = 2
+    (d / "controller.json").write_text(json.dumps(doc))
     (d / "controller.h").write_text(X.c_header(doc))
     ctl = nc.load(d)
     np.testing.assert_array_equal(ctl.actor_obs_scale, ctl.obs_scale)
@@ -534,6 +539,7 @@ def test_document_without_actor_obs_scale_loads_as_before(imqelm_results, export
     # and an old im-q-discrete export (actor_obs_scale equal to obs_scale anyway)
     old = json.loads((exported / "controller.json").read_text())
     del old["actor_obs_scale"]
+    old["format_version"] = 2
     e = tmp_path / "old_discrete"
     e.mkdir()
     (e / "controller.json").write_text(json.dumps(old))

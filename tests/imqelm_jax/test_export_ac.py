@@ -157,7 +157,7 @@ def test_files_and_format(exported, sweep_dir):
     assert sorted(p.name for p in exported.iterdir()) == [
         "controller.h", "controller.json", "controller.npz"]
     doc = json.loads((exported / "controller.json").read_text())
-    assert doc["format"] == "imqelm-controller" and doc["format_version"] == 2
+    assert doc["format"] == "imqelm-controller" and doc["format_version"] == 3
     assert doc["kind"] == "actor_critic" and doc["policy"] == "actor_sign"
     assert [o["name"] for o in doc["obs"]] == ["theta", "theta_dot", "x", "x_dot"]
     assert doc["force_levels"] == [-1.0, 1.0] and doc["max_force_N"] == 2.0
