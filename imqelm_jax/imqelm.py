@@ -4,11 +4,11 @@ maps each equation here and says why each choice was made; ``docs/learning.md`` 
 them.
 
 * S: the scaled observation ``x = [theta, theta_dot, x, x_dot] / obs_scale``.
-* The action ELM Net(4, n, 1): ``u(s) = h_a(x) . beta_a``, fixed random hidden layer
-  ``h_a``; its output, plus Gaussian exploration noise while learning, rounded to the
-  nearest level of the action set A (``force_levels``, fractions of the robot's maximum
-  force), is the force: p(s, a) of §3.1. ``(-1, 1)`` is bang-bang; a fine grid a
-  continuous force.
+* The action ELM Net(4, n, 1): ``u(s) = h_a(obs / actor_obs_scale) . beta_a`` (its own,
+  wider input scale), fixed random hidden layer ``h_a``; its output, plus Gaussian
+  exploration noise while learning, rounded to the nearest level of the action set A
+  (``force_levels``, fractions of the robot's maximum force), is the force: p(s, a) of
+  §3.1. The default 21 levels are a continuous force; ``(-1, 1)`` is bang-bang.
 * The evaluation ELM Net(5, n, 2): hidden features ``h_q(x, abar(s))`` of the state and
   the behaviour policy's mean force ``abar(s)`` (:func:`mean_level`), two outputs V and F,
   ``Q(s, a) = V + (a - abar(s)) F``: V the evaluation of the state under the policy (eqs.
