@@ -7,7 +7,7 @@
 #       extension: .py
 #       format_name: percent
 #       format_version: '1.3'
-#       jupytext_version: 1.19.7
+#       jupytext_version: 1.19.8
 #   kernelspec:
 #     display_name: Python 3 (ipykernel)
 #     language: python
@@ -37,16 +37,18 @@ if SIZE == "small":
     N_SEEDS = 4
     OVERRIDES = {"protocol.max_failures": 5, "protocol.success_steps": 300,
                  "protocol.chunk_steps": 256, "protocol.trace_steps": 64}
-    LAMS = [4.0]  # 3 settings in all: one compile each (~10 s on a loaded 2-core machine)
-    XIS = [2.0, 0.5]
+    LAMS = [0.25]  # 3 settings in all: one compile each (~10 s on a loaded 2-core machine)
+    XIS = [0.5, 2.0]
     ETAS = [1.0, 2.0]
 else:
     N_SEEDS = 256
     OVERRIDES = {}  # the paper preset and protocol: 15000 steps, 200 falls
-    LAMS = [1.0, 4.0, 16.0]
+    LAMS = [0.1, 0.25, 1.0, 4.0]
     XIS = [0.0, 0.5, 2.0]
     ETAS = [0.5, 1.0, 2.0]
-LAM0, XI0, ETA0 = 4.0, 2.0, 1.0  # the preset's values; the η line is taken at (LAM0, XI0)
+# the paper preset's values (imqelm.IMQELMConfig: lam 0.25, xi 0.5, eta 1); the η line is
+# taken at (LAM0, XI0)
+LAM0, XI0, ETA0 = 0.25, 0.5, 1.0
 PROGRESS = SIZE != "small"
 
 # %%
