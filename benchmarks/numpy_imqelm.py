@@ -103,8 +103,7 @@ class Agent:
         self.mids = 0.5 * (self.sorted_levels[1:] + self.sorted_levels[:-1])
         self.scale = np.asarray(cfg.obs_scale, np.float64)  # the evaluation ELM's input
         # the action ELM's own (imqelm._actor_scale; empty: obs_scale)
-        self.actor_scale = np.asarray(getattr(cfg, "actor_obs_scale", ()) or cfg.obs_scale,
-                                      np.float64)
+        self.actor_scale = np.asarray(cfg.actor_obs_scale or cfg.obs_scale, np.float64)
         self.k = cfg.n_hidden + 1
         self.xi = cfg.xi if cfg.intrinsic else 0.0
         self.v_fall = cfg.fall_scale * fallen_value(cfg.gamma)

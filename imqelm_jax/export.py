@@ -37,7 +37,13 @@ from pathlib import Path
 import numpy as np
 
 from imqelm_jax import outputs
-from imqelm_jax.numpy_controller import FORMAT, FORMAT_VERSION, OBS_NAMES, OBS_UNITS
+from imqelm_jax.numpy_controller import (
+    FORMAT,
+    FORMAT_VERSION,
+    OBS_NAMES,
+    OBS_UNITS,
+    doc_actor_obs_scale,
+)
 
 #: the per-run arrays every export needs from ``runs_<algo>.npz``
 RUN_FIELDS = ("success", "failures", "steps")
@@ -49,10 +55,6 @@ AC_NEEDED = RUN_FIELDS + AC_ARRAYS  # kind actor_critic
 #: the agent config fields the policy needs, per kind
 AGENT_FIELDS = ("obs_scale", "force_levels", "action_input_gain", "q_head", "activation",
                 "behaviour", "n_hidden")
-#: optional agent config fields (kind q_elm), with the value a config without them means:
-#: ``actor_obs_scale`` (``imqelm.IMQELMConfig``; empty: obs_scale) is absent from the
-#: configs of learners without it (im-q-discrete, ...) and of results written before it
-OPTIONAL_AGENT_FIELDS = {"actor_obs_scale": ()}
 AC_AGENT_FIELDS = ("obs_scale", "n_hidden")
 #: the actor-critic nets' g (``baselines.adhdp.bipolar``, fixed there, not a config field)
 AC_ACTIVATION = "bipolar_sigmoid"
@@ -272,7 +274,9 @@ def _actor_obs_scale(agent: dict, algo: str, source: str) -> list[float]:
     """The action ELM's input divisors: the config's ``actor_obs_scale``, or its
     ``obs_scale`` where that is empty or absent (``imqelm._actor_scale``)."""
     where = f"{source}/results.json" if source else "results.json"
-    v = agent.get("actor_obs_scale", OPTIONAL_AGENT_FIELDS["actor_obs_scale"])
+    # absent from the configs of learners without it (im-q-discrete, ...) and of results
+    # written before it
+    v = agent.get("actor_obs_scale")
     if v is None or (isinstance(v, (list, tuple)) and len(v) == 0):
         v = agent["obs_scale"]
     ok = (isinstance(v, (list, tuple)) and len(v) == 4
@@ -412,8 +416,7 @@ def c_header(doc: dict) -> str:
     a = {k: np.asarray(v, np.float32) for k, v in doc["actor"].items()}
     n, na = q["b"].shape[0], a["b"].shape[0]
     levels = np.asarray(doc["force_levels"], np.float32)
-    # a document from before actor_obs_scale: the action ELM used obs_scale
-    actor_scale = np.asarray(doc.get("actor_obs_scale", doc["obs_scale"]), np.float32)
+    actor_scale = np.asarray(doc_actor_obs_scale(doc), np.float32)
     lines = [
         *_c_preamble(doc, "kind q_elm (the Q reading's ELMs).", actor_critic=False),
         f"#define IMQELM_N_HIDDEN {n}",
@@ -585,8 +588,7 @@ def write(out_dir, doc: dict, force: bool = False) -> list[Path]:
     else:
         arrays = {f"{net}_{f}": np.asarray(doc[net][f], np.float32)
                   for net in ("q", "actor") for f in ("w", "b", "beta")}
-        arrays["actor_obs_scale"] = np.asarray(doc.get("actor_obs_scale", doc["obs_scale"]),
-                                               np.float32)
+        arrays["actor_obs_scale"] = np.asarray(doc_actor_obs_scale(doc), np.float32)
     arrays["obs_scale"] = np.asarray(doc["obs_scale"], np.float32)
     arrays["force_levels"] = np.asarray(doc["force_levels"], np.float32)
     arrays["max_force_N"] = np.asarray(doc["max_force_N"], np.float32)

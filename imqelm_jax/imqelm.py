@@ -96,7 +96,7 @@ class IMQELMConfig:
     # the action ELM's own input scale (empty: obs_scale). A balancing force is nearly
     # linear in the state; at the evaluation ELM's narrow scale the actor's random units
     # saturate a few degrees off upright, and the least-squares projection of the LQR
-    # onto a random 8-unit draw balances in about half of the draws (docs/learning.md)
+    # onto a random 8-unit draw balances in about half of the draws (docs/paper.md)
     actor_obs_scale: tuple[float, ...] = (0.1, 1.0, 1.0, 1.0)
     # the force level enters h_q as gain * level (0: the hidden layer sees the state only,
     # and the force enters through the (a - abar) F term)
@@ -376,6 +376,11 @@ def evaluation(q: elm.ELM, actor: elm.ELM, sigma, obs, cfg: IMQELMConfig):
     return out[0], cfg.f_scale * out[1], abar
 
 
+def _fall_value(cfg: IMQELMConfig):
+    """A fall's evaluation: ``fall_scale`` times eq. 2's ``-1 / (1 - gamma)``."""
+    return cfg.fall_scale * motivation.fallen_value(cfg.gamma)
+
+
 def _reward(v_next, v_prev, r_ex, cfg: IMQELMConfig):
     """(H, R): eq. 1 on the evaluation ``v_next`` of the state reached, eq. 6's R."""
     h = motivation.orientation(v_next, cfg.lam)
@@ -399,7 +404,7 @@ def _learn(state: IMQELMState, obs, level, r_ex, next_obs, terminal, cfg: IMQELM
     v_n, f_n, abar_n = evaluation(state.q, state.actor, state.sigma, next_obs, cfg)
     v_boot = v_n if cfg.bootstrap == "mean" else v_n + jnp.max((levels - abar_n) * f_n)
     q_sa = jnp.sum(x_sa * vec)
-    v_fall = cfg.fall_scale * motivation.fallen_value(cfg.gamma)
+    v_fall = _fall_value(cfg)
     v_next = jnp.where(terminal, v_fall, v_boot)
     h, big_r = _reward(v_next, v_prev, r_ex, cfg)
     if cfg.critic == "rls":
@@ -471,7 +476,7 @@ def _observe_only(state: IMQELMState, obs, level, r_ex, next_obs, terminal, acti
     f32 = jnp.float32
     v_prev, f_s, _ = evaluation(state.q, state.actor, state.sigma, obs, cfg)
     v_n, _, _ = evaluation(state.q, state.actor, state.sigma, next_obs, cfg)
-    v_next = jnp.where(terminal, cfg.fall_scale * motivation.fallen_value(cfg.gamma), v_n)
+    v_next = jnp.where(terminal, _fall_value(cfg), v_n)
     h, big_r = _reward(v_next, v_prev, r_ex, cfg)
     u_now = actor_output(state.actor, obs, cfg)
     a_star = jnp.clip(u_now + cfg.actor_step * f_s, -cfg.actor_clip, cfg.actor_clip)
@@ -543,7 +548,7 @@ def _window_iteration(state: IMQELMState, rows, cfg: IMQELMConfig) -> IMQELMStat
     x_next = phi(jax.vmap(lambda o, a: q_features(q, o, a, cfg))(next_obs, abar_n),
                  jnp.zeros_like(abar_n))
     x_next = jnp.where(terminal[:, None], 0.0, x_next)
-    v_fall = cfg.fall_scale * motivation.fallen_value(cfg.gamma)
+    v_fall = _fall_value(cfg)
     v_next = jnp.where(terminal, v_fall, v_n)
     _, big_r = _reward(v_next, v_s, r_ex, cfg)
     r_eff = big_r + jnp.where(terminal, cfg.gamma * v_fall, 0.0)

@@ -184,6 +184,12 @@ _ARRAYS = {"q_w": 2, "q_b": 1, "q_beta": 2, "actor_w": 2, "actor_b": 1, "actor_b
 _AC_ARRAYS = {"actor_w1": 2, "actor_w2": 1, "critic_w1": 2, "critic_w2": 1}
 
 
+def doc_actor_obs_scale(doc: dict) -> list:
+    """The action ELM's input divisors of a ``q_elm`` document: its ``actor_obs_scale``, or
+    ``obs_scale`` in a file from before that field (format versions 1 and 2)."""
+    return doc.get("actor_obs_scale", doc["obs_scale"])
+
+
 def _check_doc(doc, where: str) -> None:
     if not isinstance(doc, dict) or doc.get("format") != FORMAT:
         raise FormatError(f"{where}: not an {FORMAT} file (field 'format' is "
@@ -274,8 +280,7 @@ def from_dict(doc: dict, arrays: dict | None = None,
         ctl = Controller(
             policy=str(doc["policy"]),
             obs_scale=np.asarray(doc["obs_scale"], _F32),
-            # absent in files before version 3: the action ELM then used obs_scale
-            actor_obs_scale=np.asarray(doc.get("actor_obs_scale", doc["obs_scale"]), _F32),
+            actor_obs_scale=np.asarray(doc_actor_obs_scale(doc), _F32),
             force_levels=np.asarray(doc["force_levels"], _F32),
             max_force=float(doc["max_force_N"]),
             action_input_gain=float(doc["action_input_gain"]),
