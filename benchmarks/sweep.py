@@ -596,6 +596,10 @@ def run_algo(cfg, n_runs: int, seed: int, progress: bool = True, ckpt_dir: Path 
         "nonfinite_failures": int(per_run["nonfinite_failures"].sum()),
         "runs_with_nonfinite": int((per_run["nonfinite_failures"] > 0).sum()),
         "unfinished_runs": int((~per_run["done"]).sum()),
+        # the success test (protocol.test_trials > 0): frozen test trials that fell
+        **({} if "test_falls" not in per_run else {
+            "test_falls": int(per_run["test_falls"].sum()),
+            "runs_with_test_fall": int((per_run["test_falls"] > 0).sum())}),
         "n_devices": runner.n_devices,
         # 0: not resumed; else the chunk the run went on from (10**9: it had finished)
         "resumed_from_chunk": start,

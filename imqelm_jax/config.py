@@ -91,6 +91,17 @@ class ProtocolConfig:
     # wheel radius and friction once, each uniform in [1 - w, 1 + w] times nominal, from its
     # own key (protocol.run_params); w = 0 (the default) trains on the nominal robot
     randomise_params: float = 0.0
+    # the success test (issue 14; 0, the default, is §4.1's criterion): a training trial
+    # of success_steps is followed by this many test trials of success_steps with the
+    # controller frozen, each from a fresh initial state; the run succeeds when all of
+    # them balance, and a test trial that falls is a fall of the run (training resumes).
+    # A trial the learner survived while it kept learning is not yet a controller:
+    # frozen, 8 % of the default sweep's did not balance fresh trials (docs/robustness.md)
+    test_trials: int = 0
+    # ... each test trial on its own robot (robot only): body mass, axle-to-CoM distance,
+    # wheel radius and friction each scaled by a factor uniform in [1 - w, 1 + w]
+    # (protocol.test_params); 0: the test trials are on the training robot
+    test_randomise: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -194,6 +205,8 @@ def validate_protocol(c: ProtocolConfig, prefix: str = "protocol.") -> ProtocolC
     _check_number(p + "settle_band", c.settle_band, 0.0, 10.0, lo_open=True)
     # below 1, so that every drawn factor stays positive (a robot with a mass)
     _check_number(p + "randomise_params", c.randomise_params, 0.0, 0.9)
+    _check_int(p + "test_trials", c.test_trials, 0, 100)
+    _check_number(p + "test_randomise", c.test_randomise, 0.0, 0.9)
     return c
 
 
@@ -212,6 +225,9 @@ def validate(cfg: Config) -> Config:
     if not isinstance(cfg.protocol, ProtocolConfig):
         raise ConfigError(f"protocol must be a ProtocolConfig, got {type(cfg.protocol).__name__}")
     validate_protocol(cfg.protocol)
+    if cfg.protocol.test_randomise and cfg.env not in ("twip", "nxtway"):
+        raise ConfigError("protocol.test_randomise must be 0 unless env is a robot "
+                          f"(twip, nxtway), got env {cfg.env!r}")
     if cfg.protocol.randomise_params and cfg.env not in ("twip", "nxtway"):
         raise ConfigError("protocol.randomise_params must be 0 unless env is a robot "
                           "(twip, nxtway: it scales the robot's m, L, R, friction); "

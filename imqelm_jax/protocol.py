@@ -57,6 +57,22 @@ class RunState(NamedTuple):
     #: this run's values of the agent config fields a grid varies ({} outside a grid):
     #: traced, so a whole grid of them shares one compile (:data:`TRACEABLE`)
     hyper: dict
+    #: the frozen success test's state (``protocol.test_trials`` > 0), else None (no
+    #: leaves: a run without the test has the state, and the checkpoints, it had before)
+    test: Any = None
+
+
+class TestState(NamedTuple):
+    """The success test of ``protocol.test_trials``: a training trial that lasts
+    ``success_steps`` is followed by that many *test* trials, the controller frozen
+    (``act_greedy``: no exploration, no learning), each from a fresh initial state; the
+    run succeeds when every one lasts ``success_steps``. A test trial that falls is a fall
+    of the run (it counts against ``max_failures``) and training resumes."""
+
+    on: chex.Array  # bool: the current trial is a test trial
+    started: chex.Array  # int32: test trials started in this run (their reset keys)
+    passed: chex.Array  # int32: test trials passed since the training trial that succeeded
+    falls: chex.Array  # int32: test trials that fell (each also a fall of the run)
 
 
 #: agent config fields that may be per-run traced values instead of compile-time
@@ -113,6 +129,19 @@ def run_params(key: chex.PRNGKey, cfg: Config, params):
     return twip.scaled_params(params, m=f[0], L=f[1], R=f[2], friction=f[3])
 
 
+def test_params(key: chex.PRNGKey, j, cfg: Config, params):
+    """The robot of test trial ``j`` (``protocol.test_randomise`` = w > 0): ``params`` with
+    the body mass, axle-to-CoM distance, wheel radius and friction each scaled by its own
+    factor uniform in ``[1 - w, 1 + w]``, drawn from ``fold_in(key, 7, j)``, so that a
+    controller passes the test only if it balances robots it was not trained on."""
+    from envs import twip
+
+    w = cfg.protocol.test_randomise
+    k = jax.random.fold_in(jax.random.fold_in(key, 7), j)
+    f = jax.random.uniform(k, (4,), jnp.float32, 1.0 - w, 1.0 + w)
+    return twip.scaled_params(params, m=f[0], L=f[1], R=f[2], friction=f[3])
+
+
 def init_run(key: chex.PRNGKey, cfg: Config, params=None, hyper=None,
              agent_lib=None) -> RunState:
     """Run state before the first step: agent drawn from ``key``, first initial state.
@@ -143,6 +172,9 @@ def init_run(key: chex.PRNGKey, cfg: Config, params=None, hyper=None,
         train_trace=jnp.zeros((p.trace_steps, len(TRAIN_TRACE)), jnp.float32),
         trial_trace=jnp.zeros((p.trace_steps, len(TRIAL_TRACE)), jnp.float32),
         hyper=hyper,
+        test=None if p.test_trials == 0 else TestState(
+            on=jnp.zeros((), bool), started=jnp.zeros((), jnp.int32),
+            passed=jnp.zeros((), jnp.int32), falls=jnp.zeros((), jnp.int32)),
     )
 
 
@@ -171,25 +203,47 @@ def _advance(rs: RunState, u: chex.Array, cfg: Config, params, agent_lib):
     a_cfg, p = cfg.agent, cfg.protocol
     active = ~rs.done
     obs = rs.obs
+    testing = jnp.zeros((), bool) if rs.test is None else rs.test.on
+    if rs.test is not None and p.test_randomise > 0:  # a test trial's own robot
+        params = jax.tree.map(lambda a, b: jnp.where(testing, a, b),
+                              test_params(rs.key, rs.test.started - 1, cfg, params), params)
     idx, level = agent_lib.act(rs.agent, obs, u, a_cfg)
+    if rs.test is not None:  # a test trial: the frozen controller
+        level = jnp.where(testing, agent_lib.act_greedy(rs.agent, obs, a_cfg), level)
     force = level_to_force(level, params)
     # a fresh key a step for the sensors' noise (envs.twip.measure); ideal sensors ignore it,
     # and the unused draw is compiled away
     step_key = jax.random.fold_in(jax.random.fold_in(rs.key, 5), rs.t)
     next_obs, next_env_state, r_ex, fell, info = env.step(step_key, rs.env_state, force, params)
-    agent, si, record = agent_lib.observe(rs.agent, obs, idx, r_ex, next_obs, fell, active, a_cfg)
+    agent, si, record = agent_lib.observe(rs.agent, obs, idx, r_ex, next_obs, fell,
+                                          active & ~testing, a_cfg)
 
     trial_t = rs.trial_t + 1
     violated = jnp.abs(next_obs[0]) >= p.settle_band
     last_violation = jnp.where(violated, trial_t, rs.last_violation)
-    succeeded = (~fell) & (trial_t >= p.success_steps)
+    reached = (~fell) & (trial_t >= p.success_steps)
+    test = rs.test
+    if test is None:
+        succeeded = reached
+        enter = next_test = jnp.zeros((), bool)
+    else:
+        enter = reached & ~testing  # the training trial passed: the test begins
+        passed_now = reached & testing
+        passed = jnp.where(passed_now, test.passed + 1, jnp.where(enter, 0, test.passed))
+        succeeded = passed_now & (passed >= p.test_trials)
+        next_test = enter | (passed_now & ~succeeded)  # a new test trial is due
+        test = TestState(on=jnp.where(next_test, True, jnp.where(fell, False, testing)),
+                         started=test.started + next_test.astype(jnp.int32), passed=passed,
+                         falls=test.falls + (fell & testing).astype(jnp.int32))
     failures = rs.failures + fell.astype(jnp.int32)
     t = rs.t + 1
     abandoned = (failures > p.max_failures) | ((t >= p.max_steps) & ~succeeded)
     done = succeeded | abandoned
 
-    # trial bookkeeping: the length of every trial that ends (by a fall or by success)
-    ended = fell | succeeded
+    # trial bookkeeping: the length of every trial that ends (by a fall or by success);
+    # with the success test, of every training trial (a test trial's fall is a fall of
+    # the run, its length not kept)
+    ended = fell | succeeded if rs.test is None else (fell & ~testing) | enter
     # (each a scatter whose index is out of range, so dropped, where nothing is written:
     # no read of the old entry)
     slot = jnp.minimum(rs.failures, p.max_failures)
@@ -206,11 +260,14 @@ def _advance(rs: RunState, u: chex.Array, cfg: Config, params, agent_lib):
 
     # after a fall: whatever the agent does on failure (the re-draw, where the algorithm
     # splits it off, left to the caller)
+    # (a test trial's fall leaves the agent as it is: it did not act; the training trial
+    # that passed is ended for it when the test begins)
+    learned_fall = fell & ~testing
     if _split_failure(agent_lib):
-        agent = agent_lib.end_trial(agent, active & fell, a_cfg)
-        need_redraw = active & fell & agent_lib.needs_redraw(agent, a_cfg)
+        agent = agent_lib.end_trial(agent, active & (learned_fall | enter), a_cfg)
+        need_redraw = active & learned_fall & agent_lib.needs_redraw(agent, a_cfg)
     else:
-        agent = agent_lib.on_failure(agent, active & fell, a_cfg)
+        agent = agent_lib.on_failure(agent, active & learned_fall, a_cfg)
         need_redraw = jnp.zeros((), bool)
 
     new = RunState(
@@ -219,17 +276,20 @@ def _advance(rs: RunState, u: chex.Array, cfg: Config, params, agent_lib):
         obs=next_obs,
         agent=agent,
         t=t,
-        trial_t=jnp.where(fell, 0, trial_t),
+        trial_t=jnp.where(fell | next_test, 0, trial_t),
         failures=failures,
         done=done,
         success=succeeded,
-        last_violation=jnp.where(fell, 0, last_violation),
-        settle_steps=jnp.where(succeeded, last_violation, rs.settle_steps),
+        last_violation=jnp.where(fell | next_test, 0, last_violation),
+        # the balance time is the training trial's (with the test, the one that began it)
+        settle_steps=jnp.where(succeeded if rs.test is None else enter, last_violation,
+                               rs.settle_steps),
         nonfinite=rs.nonfinite + (fell & info["nonfinite"]).astype(jnp.int32),
         trial_lengths=trial_lengths,
         train_trace=train_trace,
         trial_trace=trial_trace,
         hyper=rs.hyper,
+        test=test,
     )
     small = lambda a, b: jnp.where(active, a, b)  # noqa: E731
     new = new._replace(
@@ -243,14 +303,22 @@ def _advance(rs: RunState, u: chex.Array, cfg: Config, params, agent_lib):
         last_violation=small(new.last_violation, rs.last_violation),
         settle_steps=small(new.settle_steps, rs.settle_steps),
         nonfinite=small(new.nonfinite, rs.nonfinite),
+        test=jax.tree.map(small, new.test, rs.test),
     )
-    return record, new, (active & fell, need_redraw)
+    return record, new, (active & (fell | next_test), need_redraw)
 
 
 def _reset_env(rs: RunState, cfg: Config, params) -> RunState:
-    """A run that fell: its new initial state, drawn from its key and fall count."""
+    """A run that fell: its new initial state, drawn from its key and fall count (a test
+    trial's from its key and test count)."""
     env = envs.make(cfg.env)
-    r_obs, r_state = env.reset(_reset_key(rs.key, rs.failures), params)
+    key = _reset_key(rs.key, rs.failures)
+    if rs.test is not None:
+        # test trial j's initial state from a stream of its own, fold_in(key, 6, j): the
+        # training trials start where they would without the test
+        key = jax.random.fold_in(jax.random.fold_in(rs.key, jnp.where(rs.test.on, 6, 1)),
+                                 jnp.where(rs.test.on, rs.test.started - 1, rs.failures))
+    r_obs, r_state = env.reset(key, params)
     return rs._replace(env_state=r_state, obs=r_obs)
 
 
@@ -680,4 +748,6 @@ def summarize_runs(state: RunState, cfg: Config, dt: float) -> dict[str, np.ndar
         "nonfinite_failures": np.asarray(s.nonfinite),
         "trial_lengths": np.asarray(s.trial_lengths),
         "done": np.asarray(s.done),
+        # with the success test (protocol.test_trials): the test trials that fell
+        **({} if s.test is None else {"test_falls": np.asarray(s.test.falls)}),
     }

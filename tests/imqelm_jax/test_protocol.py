@@ -3,6 +3,7 @@ from dataclasses import replace
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from imqelm_jax import config as C
 from imqelm_jax import protocol as P
@@ -120,3 +121,75 @@ def test_precompiled_size_is_the_one_compile_for_returns(small_cfg):
     assert runner.pending == {} and sorted(runner.compiled) == [16]
     runner.precompile(big, 16)  # already compiled: nothing started
     assert runner.pending == {}
+
+
+def _paper_small(test_trials, test_randomise=0.0):
+    cfg = C.preset("paper")
+    return replace(cfg, protocol=replace(cfg.protocol, success_steps=300, max_failures=40,
+                                         chunk_steps=256, trace_steps=64, max_steps=60_000,
+                                         test_trials=test_trials,
+                                         test_randomise=test_randomise))
+
+
+def test_success_test_off_leaves_the_run_state_as_it_was():
+    runner = P.make_runner(_paper_small(0))
+    assert runner.init(_keys([0])).test is None  # no leaves: checkpoints unchanged
+
+
+@pytest.mark.parametrize("test_randomise", [0.0, 0.9])
+def test_success_test_trains_as_without_it_until_the_first_pass_then_tests_frozen(
+        test_randomise):
+    idx = list(range(12))
+    plain, _ = _run(_paper_small(0), idx)
+    # 0.9: each test trial on a robot of its own, some far from the training robot
+    cfg = _paper_small(2, test_randomise=test_randomise)
+    tested, st = _run(cfg, idx)
+    p = cfg.protocol
+    assert plain["success"].any() and tested["success"].any()
+    from envs import twip
+    from imqelm_jax import robustness
+
+    params = twip.default_params()
+    act = robustness.policy(cfg.algo, cfg.agent)
+    frozen = jax.jit(lambda a, s0, prm: robustness.rollout(act, a, s0, prm, p.success_steps))
+    falls_in_test = []
+    for i in range(len(idx)):
+        f0 = plain["failures"][i]
+        if plain["success"][i] and test_randomise == 0:
+            # the same trials up to the first training trial that lasts success_steps
+            # (with test robots, the robot's parameters are values the step computes, not
+            # constants XLA folds in: the same run in law, not to the last bit)
+            np.testing.assert_array_equal(tested["trial_lengths"][i, :f0 + 1],
+                                          plain["trial_lengths"][i, :f0 + 1])
+            assert tested["failures"][i] >= f0
+        if not tested["success"][i]:
+            continue
+        tl = tested["trial_lengths"][i]
+        run = tl[tl >= 0]
+        # the recorded trials are the training trials, one per fall of the run: a test
+        # trial's fall is recorded as the training trial that began the test
+        # (success_steps long), its own steps are the rest of the run's steps
+        assert run[-1] == p.success_steps and run.size == tested["failures"][i] + 1
+        falls_in_test.append(int((run[:-1] == p.success_steps).sum()))
+        assert tested["test_falls"][i] == falls_in_test[-1]
+        assert tested["steps"][i] >= run.sum() + p.test_trials * p.success_steps
+        # the frozen controller the run ends with balances the test trials it passed
+        agent = jax.tree.map(lambda x, i=i: x[i], st.agent)
+        started = int(st.test.started[i])
+        key = _keys([idx[i]])[0]
+        for j in range(started - p.test_trials, started):
+            _, s0 = twip.reset(jax.random.fold_in(jax.random.fold_in(key, 6), j), params)
+            robot = params
+            if test_randomise:
+                robot = P.test_params(key, j, cfg, params)
+                assert float(robot.L) != float(params.L)
+            assert not bool(frozen(agent, s0, robot).fell)
+    assert max(falls_in_test) > 0  # some frozen controller failed a test and trained on
+
+
+def test_success_test_result_does_not_depend_on_batch_position():
+    cfg = _paper_small(1)
+    ref_idx = [5, 3, 0, 1]
+    _, ref = _run(cfg, ref_idx)
+    _, st = _run(cfg, [0, 5])
+    _assert_same_runs(ref, [2, 0], st, [0, 1])
