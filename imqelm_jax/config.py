@@ -91,12 +91,14 @@ class ProtocolConfig:
     # wheel radius and friction once, each uniform in [1 - w, 1 + w] times nominal, from its
     # own key (protocol.run_params); w = 0 (the default) trains on the nominal robot
     randomise_params: float = 0.0
-    # the success test (issue 14; 0, the default, is §4.1's criterion): a training trial
-    # of success_steps is followed by this many test trials of success_steps with the
-    # controller frozen, each from a fresh initial state; the run succeeds when all of
-    # them balance, and a test trial that falls is a fall of the run (training resumes).
-    # A trial the learner survived while it kept learning is not yet a controller:
-    # frozen, 8 % of the default sweep's did not balance fresh trials (docs/robustness.md)
+    # the success test (issue 14; 0 is §4.1's criterion as written, 1 the paper and
+    # realistic presets'): a training trial of success_steps is followed by this many
+    # test trials of success_steps with the controller frozen, each from a fresh initial
+    # state; the run succeeds when all of them balance, and a test trial that falls is a
+    # fall of the run (training resumes). A trial the learner survived while it kept
+    # learning is not yet a controller: without the test, 6 % of fresh nominal trials
+    # of the paper preset's successful controllers fell, 22 % on nxtway
+    # (docs/robustness.md)
     test_trials: int = 0
     # ... each test trial on its own robot (robot only): body mass, axle-to-CoM distance,
     # wheel radius and friction each scaled by a factor uniform in [1 - w, 1 + w]
@@ -313,7 +315,7 @@ def _paper() -> Config:
     (:mod:`imqelm_jax.imqelm`, its defaults; ``docs/paper.md``)."""
     from imqelm_jax import imqelm
 
-    return Config(algo="im-q-elm", agent=imqelm.IMQELMConfig())
+    return Config(algo="im-q-elm", agent=imqelm.IMQELMConfig(), protocol=_TESTED)
 
 
 def _grad_ac() -> Config:
@@ -334,7 +336,13 @@ def _realistic() -> Config:
     from imqelm_jax import imqelm
 
     levels = tuple(round(0.025 * i, 3) for i in range(-10, 11))
-    return Config(algo="im-q-elm", env="nxtway", agent=imqelm.IMQELMConfig(force_levels=levels))
+    return Config(algo="im-q-elm", env="nxtway", agent=imqelm.IMQELMConfig(force_levels=levels),
+                  protocol=_TESTED)
+
+
+#: §4.1's protocol with one frozen test trial after the training trial that succeeds
+#: (``test_trials``): a success is a controller that balances a trial it did not learn in
+_TESTED = ProtocolConfig(test_trials=1)
 
 
 #: name -> a function building the preset (the algorithms' configs live in modules that

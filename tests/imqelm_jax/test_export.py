@@ -24,11 +24,14 @@ ROOT = Path(__file__).resolve().parents[2]
 
 @pytest.fixture(scope="module")
 def sweep_dir(tmp_path_factory):
-    """A real (tiny) sweep of im-q-discrete: 3 seeds, success at 80 steps, up to 30 falls."""
+    """A real (tiny) sweep of im-q-discrete: 3 seeds, success at 80 steps, up to 30 falls,
+    no frozen success test (the rollout tests want a controller that still falls from some
+    initial states, so that the comparisons cover falls and resets)."""
     from benchmarks import sweep
 
     out = tmp_path_factory.mktemp("sweep")
     rc = sweep.main(["--algos", "im-q-discrete", "--seeds", "3", "--quiet", "--out", str(out),
+                     "--set", "protocol.test_trials=0",
                      "--set", "protocol.success_steps=80", "--set", "protocol.max_failures=30",
                      "--set", "protocol.chunk_steps=256", "--set", "agent.replay_size=256"])
     assert rc == 0
