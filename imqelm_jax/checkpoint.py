@@ -86,6 +86,27 @@ def _manager(directory: Path, max_to_keep: int = 1):
 
 
 @_orbax_quiet()
+def _stored(tree):
+    """What is stored of a state: a NamedTuple or dict without its top-level fields that
+    are None (an optional part a run does not have, such as ``RunState.test`` without the
+    success test), so that adding such a field leaves the checkpoints of the runs that do
+    not use it as they were, and older checkpoints restore."""
+    if isinstance(tree, tuple) and hasattr(tree, "_asdict"):
+        tree = tree._asdict()
+    if isinstance(tree, dict):
+        return {k: v for k, v in tree.items() if v is not None}
+    return tree
+
+
+def _rebuilt(template, restored):
+    """``restored`` (what :func:`_stored` kept) in the structure of ``template``."""
+    if isinstance(template, tuple) and hasattr(template, "_asdict"):
+        return type(template)(**{k: restored.get(k) for k in template._fields})
+    if isinstance(template, dict):
+        return {k: restored.get(k) for k in template}
+    return restored
+
+
 def save(directory: Path, state, next_chunk: int, meta: dict[str, Any]) -> None:
     """Saves ``state`` as step ``next_chunk`` and waits until it is committed, so a kill
     right after returns loses nothing that was saved.
@@ -97,7 +118,7 @@ def save(directory: Path, state, next_chunk: int, meta: dict[str, Any]) -> None:
     import orbax.checkpoint as ocp
 
     body = {"format": FORMAT, "version": VERSION, "next_chunk": int(next_chunk), **meta}
-    host_state = jax.device_get(state)
+    host_state = _stored(jax.device_get(state))
     target = Path(directory).absolute() / str(int(next_chunk))
     try:
         mngr = _manager(directory)
@@ -185,7 +206,7 @@ def restore(directory: Path, template) -> tuple[Any, int, dict]:
         if meta.get("format") != FORMAT or meta.get("version") != VERSION:
             raise CheckpointError(f"{directory}: not a {FORMAT} v{VERSION} checkpoint (found "
                                   f"{meta.get('format')} v{meta.get('version')})")
-        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, template)
+        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, _stored(template))
         out = mngr.restore(step, args=ocp.args.Composite(
             state=ocp.args.StandardRestore(abstract)))
     except CheckpointError:
@@ -195,7 +216,7 @@ def restore(directory: Path, template) -> tuple[Any, int, dict]:
                               f"{first_line(e)}") from None
     finally:
         mngr.close()
-    return out["state"], int(meta["next_chunk"]), meta
+    return _rebuilt(template, out["state"]), int(meta["next_chunk"]), meta
 
 
 #: written into a step's folder once orbax has committed it: each file's size and SHA-256.

@@ -23,6 +23,42 @@ def test_restored_agents_act_exactly_as_before(small_cfg, tmp_path):
     np.testing.assert_array_equal(act(st.agent, obs), act(back.agent, obs))
 
 
+def test_a_state_saved_before_an_optional_field_existed_restores(small_cfg, tmp_path):
+    """RunState.test (the success test) is None without the test: a checkpoint written
+    before the field existed (the same state without it) restores into today's state, and
+    one written today stores no trace of it, so both read back the same."""
+    runner = P.make_runner(small_cfg)
+    keys = jax.random.split(jax.random.PRNGKey(5), 2)
+    st = P.run_batch(runner, keys)
+    assert st.test is None
+    old = {k: v for k, v in st._asdict().items() if k != "test"}  # the earlier layout
+    checkpoint.save(tmp_path / "old", old, 3, {})
+    checkpoint.save(tmp_path / "new", st, 3, {})
+    for d in ("old", "new"):
+        back, _, _ = checkpoint.restore(tmp_path / d, runner.init(keys))
+        assert isinstance(back, P.RunState) and back.test is None
+        for a, b in zip(jax.tree.leaves(st), jax.tree.leaves(back), strict=True):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_a_state_with_the_success_test_round_trips(tmp_path):
+    from dataclasses import replace
+
+    from imqelm_jax import config as C
+
+    cfg = C.preset("paper")
+    cfg = replace(cfg, protocol=replace(cfg.protocol, success_steps=100, max_failures=5,
+                                        chunk_steps=256, trace_steps=16, max_steps=512))
+    runner = P.make_runner(cfg)
+    keys = jax.random.split(jax.random.PRNGKey(1), 2)
+    st = P.run_batch(runner, keys)
+    assert st.test is not None
+    checkpoint.save(tmp_path / "ck", st, 1, {})
+    back, _, _ = checkpoint.restore(tmp_path / "ck", runner.init(keys))
+    for a, b in zip(jax.tree.leaves(st), jax.tree.leaves(back), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 def test_missing_checkpoint_names_the_folder(tmp_path):
     with pytest.raises(checkpoint.CheckpointError, match="no finished checkpoint"):
         checkpoint.restore(tmp_path / "nothing", {"x": jnp.zeros(2)})
