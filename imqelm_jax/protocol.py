@@ -451,8 +451,10 @@ def _chunk(rs: RunState, chunk_index: chex.Array, cfg: Config, params,
             ag = jax.vmap(lambda a, rec, h: store(a, rec, _run_cfg(cfg, h).agent),
                           in_axes=(0, 1, 0))(ag, records, rs.hyper)
         if solve is not None:
+            # a run in a test trial of the success test is frozen: no block solve either
+            on = ~rs.done if rs.test is None else ~rs.done & ~rs.test.on
             ag = jax.vmap(lambda a, k, on, h: solve(a, k, on, _run_cfg(cfg, h).agent))(
-                ag, sk, ~rs.done, rs.hyper)
+                ag, sk, on, rs.hyper)
         return rs._replace(agent=ag), None
 
     begin = getattr(agent_lib, "begin_chunk", None)

@@ -193,3 +193,33 @@ def test_success_test_result_does_not_depend_on_batch_position():
     _, ref = _run(cfg, ref_idx)
     _, st = _run(cfg, [0, 5])
     _assert_same_runs(ref, [2, 0], st, [0, 1])
+
+
+def test_success_test_freezes_a_block_solving_learner():
+    """The closed-form learner's window solver solves both ELMs at the end of every block
+    from its replay window: during a test trial that solve may not change the controller
+    (the protocol passes the solve its runs in a test as inactive)."""
+    cfg = C.preset("paper")
+    # chunks of one block: a test trial spans several chunks
+    cfg = replace(cfg, agent=replace(cfg.agent, solver="window", window=256, solve_every=64),
+                  protocol=replace(cfg.protocol, success_steps=300, max_failures=40,
+                                   chunk_steps=64, trace_steps=64, max_steps=40_000,
+                                   test_trials=2))
+    runner = P.make_runner(cfg)
+    st = runner.init(_keys(list(range(8))))
+    frozen_seen = 0
+    for i in range(cfg.protocol.max_steps // 64):
+        before = st
+        st = runner.chunk(jax.tree.map(jnp.copy, st), jnp.asarray(i, jnp.int32))
+        # a run that was in the same test trial for the whole chunk: the same ELMs
+        whole = np.asarray(before.test.on & st.test.on
+                           & (st.test.started == before.test.started)
+                           & (st.failures == before.failures) & ~before.done)
+        for r in np.nonzero(whole)[0]:
+            frozen_seen += 1
+            for a, b in zip(jax.tree.leaves((before.agent.q, before.agent.actor)),
+                            jax.tree.leaves((st.agent.q, st.agent.actor)), strict=True):
+                np.testing.assert_array_equal(np.asarray(a)[r], np.asarray(b)[r])
+        if bool(jnp.all(st.done)):
+            break
+    assert frozen_seen > 0 and bool(st.success.any())
