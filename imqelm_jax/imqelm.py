@@ -79,6 +79,12 @@ class IMQELMConfig:
     # as a shaping potential, R = xi (gamma H(V(s')) - H(V(s))) + eta r (Ng et al. 1999:
     # it cannot change which policy is optimal; a measured alternative, docs/learning.md)
     im_form: str = "paper"
+    # an x term beside the paper's r (0: r as §4.1 gives it): r - x_cost when the state
+    # reached is x_band m or more from the start, so that a drift in x costs something
+    # within the horizon (the paper's r is theta's band only, and gamma 0.86 sees about 7
+    # steps: a drift off the floor 10 s later is invisible; docs/robustness.md)
+    x_cost: float = 0.0
+    x_band: float = 0.5
     # --- the ELMs: action Net(4, n, 1), evaluation Net(5, n, 2) ---
     n_hidden: int = 8
     activation: str = "bipolar_sigmoid"
@@ -176,6 +182,8 @@ def validate(cfg: IMQELMConfig, prefix: str = "agent.") -> IMQELMConfig:
     _check_number(p + "eta", cfg.eta, -10.0, 10.0)
     _check_number(p + "lam", cfg.lam, 0.0, 1e3, lo_open=True)
     _check_choice(p + "im_form", cfg.im_form, ("paper", "potential"))
+    _check_number(p + "x_cost", cfg.x_cost, 0.0, 100.0)
+    _check_number(p + "x_band", cfg.x_band, 0.0, 1e3, lo_open=True)
     _check_int(p + "n_hidden", cfg.n_hidden, 1, 1024)
     _check_choice(p + "activation", cfg.activation, ACTIVATIONS)
     _check_number(p + "weight_range", cfg.weight_range, 0.0, 1e3, lo_open=True)
@@ -381,6 +389,14 @@ def _fall_value(cfg: IMQELMConfig):
     return cfg.fall_scale * motivation.fallen_value(cfg.gamma)
 
 
+def _external(r_ex, next_obs, cfg: IMQELMConfig):
+    """The external reward the learner learns from: the env's r (§4.1), less ``x_cost``
+    where the state reached lies ``x_band`` or more from x = 0."""
+    if cfg.x_cost == 0:
+        return r_ex
+    return r_ex - cfg.x_cost * (jnp.abs(next_obs[..., 2]) >= cfg.x_band)
+
+
 def _reward(v_next, v_prev, r_ex, cfg: IMQELMConfig):
     """(H, R): eq. 1 on the evaluation ``v_next`` of the state reached, eq. 6's R."""
     h = motivation.orientation(v_next, cfg.lam)
@@ -406,7 +422,7 @@ def _learn(state: IMQELMState, obs, level, r_ex, next_obs, terminal, cfg: IMQELM
     q_sa = jnp.sum(x_sa * vec)
     v_fall = _fall_value(cfg)
     v_next = jnp.where(terminal, v_fall, v_boot)
-    h, big_r = _reward(v_next, v_prev, r_ex, cfg)
+    h, big_r = _reward(v_next, v_prev, _external(r_ex, next_obs, cfg), cfg)
     if cfg.critic == "rls":
         # eq. 7 (with eq. 6's R); the bootstrap after a fall is the fallen robot's value
         y = q_sa + cfg.kappa * (big_r + cfg.gamma * v_next - q_sa)
@@ -477,7 +493,7 @@ def _observe_only(state: IMQELMState, obs, level, r_ex, next_obs, terminal, acti
     v_prev, f_s, _ = evaluation(state.q, state.actor, state.sigma, obs, cfg)
     v_n, _, _ = evaluation(state.q, state.actor, state.sigma, next_obs, cfg)
     v_next = jnp.where(terminal, _fall_value(cfg), v_n)
-    h, big_r = _reward(v_next, v_prev, r_ex, cfg)
+    h, big_r = _reward(v_next, v_prev, _external(r_ex, next_obs, cfg), cfg)
     u_now = actor_output(state.actor, obs, cfg)
     a_star = jnp.clip(u_now + cfg.actor_step * f_s, -cfg.actor_clip, cfg.actor_clip)
     new = state._replace(trial_t=state.trial_t + 1, t=state.t + 1)
@@ -550,7 +566,7 @@ def _window_iteration(state: IMQELMState, rows, cfg: IMQELMConfig) -> IMQELMStat
     x_next = jnp.where(terminal[:, None], 0.0, x_next)
     v_fall = _fall_value(cfg)
     v_next = jnp.where(terminal, v_fall, v_n)
-    _, big_r = _reward(v_next, v_s, r_ex, cfg)
+    _, big_r = _reward(v_next, v_s, _external(r_ex, next_obs, cfg), cfg)
     r_eff = big_r + jnp.where(terminal, cfg.gamma * v_fall, 0.0)
     a_mat = _gram(x_sa, x_sa - cfg.gamma * x_next, w) + cfg.ridge * jnp.eye(2 * k)
     b = jnp.sum((w * r_eff)[:, None] * x_sa, axis=0)

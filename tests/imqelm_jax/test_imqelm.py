@@ -105,6 +105,29 @@ def test_potential_form_shapes_with_gamma_h_next_minus_h_now():
         np.testing.assert_array_equal(x, y)
 
 
+def test_x_cost_is_taken_from_r_where_the_state_reached_is_off_x_band():
+    """x_cost: R's external part is r - x_cost where |x'| >= x_band (the same for the
+    mirrored transition, whose x' is -x'); 0 leaves the paper's r and the same learner."""
+    s = jnp.asarray([0.01, 0.0, 0.58, 0.1], jnp.float32)
+    near, far = s.at[2].set(0.3), s.at[2].set(0.61)
+    st = imqelm.init(jax.random.PRNGKey(0), _cfg())
+    for nxt, cost in ((near, 0.0), (far, 1.5)):
+        args = (s, jnp.asarray(1), jnp.asarray(0.0), nxt, jnp.asarray(False),
+                jnp.asarray(True))
+        _, with_x, _ = imqelm.observe(st, *args, _cfg(x_cost=1.5, x_band=0.6))
+        _, plain, _ = imqelm.observe(st, *args, _cfg())
+        np.testing.assert_allclose(with_x.big_r, plain.big_r - cost, rtol=1e-6)
+    np.testing.assert_allclose(imqelm._external(jnp.asarray(-1.0), -far, _cfg(x_cost=2.0,
+                                                                             x_band=0.6)),
+                               -3.0)
+    a, _, _ = imqelm.observe(st, s, jnp.asarray(1), jnp.asarray(0.0), far, jnp.asarray(False),
+                             jnp.asarray(True), _cfg(x_cost=0.0))
+    b, _, _ = imqelm.observe(st, s, jnp.asarray(1), jnp.asarray(0.0), far, jnp.asarray(False),
+                             jnp.asarray(True), _cfg())
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_array_equal(x, y)
+
+
 def test_a_fall_is_valued_fall_scale_times_eq_2():
     """A fall's bootstrap is fall_scale times eq. 2's -1/(1 - gamma), IM on or off (valuing
     it by eq. 6's R, -(xi + eta)/(1 - gamma), was measured worse: docs/learning.md)."""
@@ -156,7 +179,8 @@ def test_redraw_when_stuck_gives_new_hidden_layers():
                                          ("critic_forgetting", 0.0), ("noise_hold", 0),
                                          ("learn", "yes"), ("fall_scale", -1.0),
                                          ("im_form", "shaped"), ("solver", "lsq"),
-                                         ("window", 0), ("window_iters", 0)])
+                                         ("window", 0), ("window_iters", 0),
+                                         ("x_cost", -1.0), ("x_band", 0.0)])
 def test_bad_config_names_the_field(field, value):
     with pytest.raises(C.ConfigError, match=f"agent.{field}"):
         imqelm.validate(_cfg(**{field: value}))
