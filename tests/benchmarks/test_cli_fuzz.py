@@ -157,6 +157,10 @@ BAD_TUPLE = st.one_of(
     GARBAGE)
 
 
+#: tuple fields whose empty value is valid (actor_obs_scale: () means obs_scale)
+EMPTY_ALLOWED = ("actor_obs_scale",)
+
+
 def _bad_value(key: str, default):
     name = key.split(".", 1)[1]
     if isinstance(default, bool):
@@ -170,6 +174,8 @@ def _bad_value(key: str, default):
     if isinstance(default, str):
         return st.text(max_size=12).filter(lambda s: s.strip() not in CHOICES.get(name, ()))
     if isinstance(default, tuple):
+        if name in EMPTY_ALLOWED:  # "" is the empty tuple, a valid value of these
+            return BAD_TUPLE.filter(lambda v: v.strip() != "")
         return BAD_TUPLE
     raise AssertionError(f"no fuzz strategy for {key} ({type(default).__name__}): add one")
 
