@@ -4,9 +4,11 @@ that batches it.
 One *run* (the paper's "experiment") is a sequence of trials on one agent: a trial ends
 when the robot falls; after a fall the initial state is re-drawn (and, with
 ``agent.redraw_on_failure``, the hidden layers); the run succeeds when a trial lasts
-``success_steps`` (15000) consecutive steps and is abandoned after ``max_failures`` (200)
-falls without success, or at ``max_steps``. Per run it records success, falls before
-success, steps, the balance time of the successful trial and every trial's length.
+``success_steps`` (15000) consecutive steps (with ``protocol.test_trials``, and its
+controller, frozen, then balances that many fresh test trials: :class:`TestState`) and is
+abandoned after ``max_failures`` (200) falls without success, or at ``max_steps``. Per
+run it records success, falls before success, steps, the balance time of the successful
+trial and every trial's length.
 
 Batching: :func:`make_runner` vmaps the unbatched :func:`_step` over runs and advances all
 runs in lock step, ``chunk_steps`` per jit call; a finished run is masked (its state stops
@@ -100,8 +102,21 @@ def env_params(cfg: Config):
     return env, params
 
 
-def _reset_key(key, failures):
-    return jax.random.fold_in(jax.random.fold_in(key, 1), failures)
+def _reset_key(key, index, stream=1):
+    """The initial state's key: training trial ``index`` (the fall count) on stream 1, test
+    trial ``index`` of the success test on stream 6 (so that the training trials start
+    where they would without the test)."""
+    return jax.random.fold_in(jax.random.fold_in(key, stream), index)
+
+
+def _scaled_robot(key, w, params):
+    """``params`` with the body mass, axle-to-CoM distance, wheel radius and friction each
+    scaled by its own factor uniform in ``[1 - w, 1 + w]`` drawn from ``key``, inertias
+    rescaled consistently (``envs.twip.scaled_params``)."""
+    from envs import twip  # validate() allows these robots only
+
+    f = jax.random.uniform(key, (4,), jnp.float32, 1.0 - w, 1.0 + w)
+    return twip.scaled_params(params, m=f[0], L=f[1], R=f[2], friction=f[3])
 
 
 def level_to_force(level: chex.Array, params) -> chex.Array:
@@ -123,10 +138,7 @@ def run_params(key: chex.PRNGKey, cfg: Config, params):
     w = cfg.protocol.randomise_params
     if w == 0:
         return params
-    from envs import twip  # validate() allows randomisation on the robot only
-
-    f = jax.random.uniform(jax.random.fold_in(key, 3), (4,), jnp.float32, 1.0 - w, 1.0 + w)
-    return twip.scaled_params(params, m=f[0], L=f[1], R=f[2], friction=f[3])
+    return _scaled_robot(jax.random.fold_in(key, 3), w, params)
 
 
 def test_params(key: chex.PRNGKey, j, cfg: Config, params):
@@ -134,12 +146,8 @@ def test_params(key: chex.PRNGKey, j, cfg: Config, params):
     the body mass, axle-to-CoM distance, wheel radius and friction each scaled by its own
     factor uniform in ``[1 - w, 1 + w]``, drawn from ``fold_in(key, 7, j)``, so that a
     controller passes the test only if it balances robots it was not trained on."""
-    from envs import twip
-
-    w = cfg.protocol.test_randomise
-    k = jax.random.fold_in(jax.random.fold_in(key, 7), j)
-    f = jax.random.uniform(k, (4,), jnp.float32, 1.0 - w, 1.0 + w)
-    return twip.scaled_params(params, m=f[0], L=f[1], R=f[2], friction=f[3])
+    return _scaled_robot(jax.random.fold_in(jax.random.fold_in(key, 7), j),
+                         cfg.protocol.test_randomise, params)
 
 
 def init_run(key: chex.PRNGKey, cfg: Config, params=None, hyper=None,
@@ -243,7 +251,7 @@ def _advance(rs: RunState, u: chex.Array, cfg: Config, params, agent_lib):
     # trial bookkeeping: the length of every trial that ends (by a fall or by success);
     # with the success test, of every training trial (a test trial's fall is a fall of
     # the run, its length not kept)
-    ended = fell | succeeded if rs.test is None else (fell & ~testing) | enter
+    ended = (fell | succeeded) if rs.test is None else ((fell & ~testing) | enter)
     # (each a scatter whose index is out of range, so dropped, where nothing is written:
     # no read of the old entry)
     slot = jnp.minimum(rs.failures, p.max_failures)
@@ -312,12 +320,12 @@ def _reset_env(rs: RunState, cfg: Config, params) -> RunState:
     """A run that fell: its new initial state, drawn from its key and fall count (a test
     trial's from its key and test count)."""
     env = envs.make(cfg.env)
-    key = _reset_key(rs.key, rs.failures)
-    if rs.test is not None:
-        # test trial j's initial state from a stream of its own, fold_in(key, 6, j): the
-        # training trials start where they would without the test
-        key = jax.random.fold_in(jax.random.fold_in(rs.key, jnp.where(rs.test.on, 6, 1)),
-                                 jnp.where(rs.test.on, rs.test.started - 1, rs.failures))
+    if rs.test is None:
+        key = _reset_key(rs.key, rs.failures)
+    else:
+        on = rs.test.on
+        key = _reset_key(rs.key, jnp.where(on, rs.test.started - 1, rs.failures),
+                         stream=jnp.where(on, 6, 1))
     r_obs, r_state = env.reset(key, params)
     return rs._replace(env_state=r_state, obs=r_obs)
 
