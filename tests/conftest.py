@@ -4,13 +4,35 @@ The command-line jobs split a CPU-only host into one XLA device per core before 
 (``imqelm_jax/host.py``). In the test process that would depend on which test happens to
 start JAX first; results do not depend on the device count, but batch sizes and compiled
 programs that tests look at do. Tests that want several devices start a subprocess with
-their own ``JAX_NUM_CPU_DEVICES``."""
+their own ``JAX_NUM_CPU_DEVICES``.
+
+It also gives the suite a persistent XLA compilation cache (``JAX_COMPILATION_CACHE_DIR``,
+by default a folder of the system's temporary directory; set it to choose another). Most of
+the suite's time is XLA compiling the same few chunk programs again: the sweeps that a
+resume test runs twice, the test of each batch size, the command-line jobs the tests start
+as subprocesses (they inherit the setting). A cached program is the same executable, so no
+result changes; the cache's key is the program, the compile options and the JAX version,
+so a stale entry is never used. The command-line jobs themselves use no cache unless the
+user sets one (issue 12 times them cold)."""
 
 import os
+import sys
+import tempfile
+from pathlib import Path
 
 import pytest
 
 os.environ.setdefault("JAX_NUM_CPU_DEVICES", "1")
+_CACHE = Path(tempfile.gettempdir()) / f"imqelm_jax_tests_xla_cache_{os.getuid()}"
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(_CACHE))
+# the chunk programs take seconds; the many tiny programs are cheaper to compile than to store
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")
+if "jax" in sys.modules:  # imported before this file (a plugin): the settings by hand
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+    jax.config.update("jax_persistent_cache_min_compile_time_secs",
+                      float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
 
 
 @pytest.fixture

@@ -63,7 +63,9 @@ def reference(tmp_path_factory):
         proc.wait()
 
 
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+# SIGINT (Ctrl-C) in the default run; SIGTERM takes the same handler, with -m slow
+@pytest.mark.parametrize("sig", [pytest.param(signal.SIGTERM, marks=pytest.mark.slow),
+                                 signal.SIGINT], ids=["SIGTERM", "SIGINT"])
 def test_a_signalled_sweep_checkpoints_says_how_to_resume_and_resumes_identically(
         sig, reference, tmp_path):
     whole_dir, whole, cache = reference

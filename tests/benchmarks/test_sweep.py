@@ -110,6 +110,7 @@ def _fresh_sweep(tmp_path, env, *extra):
     return json.loads((tmp_path / "results.json").read_text())["algorithms"]["elm-ac-grad"]
 
 
+@pytest.mark.slow  # two sweeps in fresh processes; test_sharding checks the device counts
 def test_default_sweep_uses_one_host_device_per_core_and_changes_no_result(tmp_path,
                                                                            unpinned_env):
     from imqelm_jax import host

@@ -28,9 +28,14 @@ def reference():
 @pytest.mark.parametrize("algo", fixture.ALGOS)
 def test_per_run_results_identical_to_the_fixture(algo, reference):
     got = fixture.run(algo)
-    want = {k.split("/", 1)[1]: v for k, v in reference.items() if k.startswith(algo + "/")}
-    assert set(got) == set(want)
-    for k, v in want.items():
+    refs = fixture.references(algo)
+    for ref in refs:
+        assert set(got) == set(ref)
+    # the same bits as one stored reference (the host-dependent learner has one per
+    # machine class seen: fixture.ALT)
+    if any(fixture.same(got, ref) for ref in refs):
+        return
+    for k, v in refs[0].items():
         np.testing.assert_array_equal(got[k], v, err_msg=f"{algo}: {k}")
 
 
