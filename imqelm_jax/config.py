@@ -104,6 +104,17 @@ class ProtocolConfig:
     # wheel radius and friction each scaled by a factor uniform in [1 - w, 1 + w]
     # (protocol.test_params); 0: the test trials are on the training robot
     test_randomise: float = 0.0
+    # perturbations during training trials (robot only; issue 14's "noise and pushes during
+    # training"), so that the learner meets the disturbances the robustness test applies
+    # (imqelm_jax/robustness.py): Gaussian noise on the observed theta (rad) and theta_dot
+    # (rad/s), and a horizontal impulse at the body's CoM (N s, random sign) at each step
+    # with probability 1 / train_push_interval. The learner acts on and learns from the
+    # noisy observation; falls, the reward band and the balance time are the robot's own.
+    # The test trials are unperturbed. 0: none (the paper's protocol)
+    train_noise_theta: float = 0.0
+    train_noise_theta_dot: float = 0.0
+    train_push: float = 0.0
+    train_push_interval: int = 500
 
 
 @dataclass(frozen=True)
@@ -209,6 +220,10 @@ def validate_protocol(c: ProtocolConfig, prefix: str = "protocol.") -> ProtocolC
     _check_number(p + "randomise_params", c.randomise_params, 0.0, 0.9)
     _check_int(p + "test_trials", c.test_trials, 0, 100)
     _check_number(p + "test_randomise", c.test_randomise, 0.0, 0.9)
+    _check_number(p + "train_noise_theta", c.train_noise_theta, 0.0, 1.0)
+    _check_number(p + "train_noise_theta_dot", c.train_noise_theta_dot, 0.0, 10.0)
+    _check_number(p + "train_push", c.train_push, 0.0, 10.0)
+    _check_int(p + "train_push_interval", c.train_push_interval, 1, 1_000_000)
     return c
 
 
@@ -230,6 +245,11 @@ def validate(cfg: Config) -> Config:
     if cfg.protocol.test_randomise and cfg.env not in ("twip", "nxtway"):
         raise ConfigError("protocol.test_randomise must be 0 unless env is a robot "
                           f"(twip, nxtway), got env {cfg.env!r}")
+    pr = cfg.protocol
+    if (pr.train_noise_theta or pr.train_noise_theta_dot or pr.train_push) and \
+            cfg.env not in ("twip", "nxtway"):
+        raise ConfigError("protocol.train_noise_theta, train_noise_theta_dot and train_push "
+                          f"must be 0 unless env is a robot (twip, nxtway), got env {cfg.env!r}")
     if cfg.protocol.randomise_params and cfg.env not in ("twip", "nxtway"):
         raise ConfigError("protocol.randomise_params must be 0 unless env is a robot "
                           "(twip, nxtway: it scales the robot's m, L, R, friction); "

@@ -27,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
+from envs import twip
 from imqelm_jax import algorithms, fast_prng
 from imqelm_jax.config import Config, validate
 
@@ -222,8 +223,20 @@ def _advance(rs: RunState, u: chex.Array, cfg: Config, params, agent_lib):
     # a fresh key a step for the sensors' noise (envs.twip.measure); ideal sensors ignore it,
     # and the unused draw is compiled away
     step_key = jax.random.fold_in(jax.random.fold_in(rs.key, 5), rs.t)
-    next_obs, next_env_state, r_ex, fell, info = env.step(step_key, rs.env_state, force, params)
-    agent, si, record = agent_lib.observe(rs.agent, obs, idx, r_ex, next_obs, fell,
+    env_state = rs.env_state
+    if p.train_push > 0:  # a blow before this step's dynamics, in training trials only
+        pu = jax.random.uniform(jax.random.fold_in(jax.random.fold_in(rs.key, 9), rs.t), (2,))
+        hit = (pu[0] * p.train_push_interval < 1.0) & ~testing
+        impulse = jnp.where(hit, jnp.where(pu[1] < 0.5, -p.train_push, p.train_push), 0.0)
+        env_state = twip.push(env_state, impulse, params)
+    next_obs, next_env_state, r_ex, fell, info = env.step(step_key, env_state, force, params)
+    seen_obs = next_obs
+    if p.train_noise_theta > 0 or p.train_noise_theta_dot > 0:  # training trials only
+        z = jax.random.normal(jax.random.fold_in(jax.random.fold_in(rs.key, 8), rs.t), (2,))
+        noise = jnp.stack([p.train_noise_theta * z[0], p.train_noise_theta_dot * z[1]])
+        noise = jnp.where(testing, 0.0, noise)
+        seen_obs = next_obs.at[:2].add(noise.astype(next_obs.dtype))
+    agent, si, record = agent_lib.observe(rs.agent, obs, idx, r_ex, seen_obs, fell,
                                           active & ~testing, a_cfg)
 
     trial_t = rs.trial_t + 1
@@ -281,7 +294,7 @@ def _advance(rs: RunState, u: chex.Array, cfg: Config, params, agent_lib):
     new = RunState(
         key=rs.key,
         env_state=next_env_state,
-        obs=next_obs,
+        obs=seen_obs,
         agent=agent,
         t=t,
         trial_t=jnp.where(fell | next_test, 0, trial_t),

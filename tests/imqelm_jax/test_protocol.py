@@ -223,3 +223,63 @@ def test_success_test_freezes_a_block_solving_learner():
         if bool(jnp.all(st.done)):
             break
     assert frozen_seen > 0 and bool(st.success.any())
+
+
+# --- perturbations during training (protocol.train_noise_*, train_push) ----------------------
+
+def _one_step(**proto):
+    """One step of run 0 of the paper preset with ``proto``, in a training trial and (the
+    same state) in a test trial: the two new run states."""
+    from envs import twip  # noqa: F401
+    from imqelm_jax import algorithms
+
+    cfg = C.preset("paper")
+    cfg = C.validate(replace(cfg, protocol=replace(cfg.protocol, **proto)))
+    lib = algorithms.get(cfg.algo).module
+    _, params = P.env_params(cfg)
+    rs = P.init_run(jax.random.PRNGKey(0), cfg, params, None, lib)
+    step = jax.jit(lambda r: P._advance(r, jnp.asarray(0.3), cfg, params, lib)[1])
+    testing = rs._replace(test=rs.test._replace(on=jnp.asarray(True)))
+    return step(rs), step(testing)
+
+
+def test_training_noise_is_what_the_learner_sees_not_what_the_robot_does():
+    from envs import twip
+
+    clean, clean_test = _one_step()
+    noisy, noisy_test = _one_step(train_noise_theta=0.01, train_noise_theta_dot=0.1)
+    # the robot moved as without the noise (the first action saw the same initial state)
+    for a, b in zip(jax.tree.leaves(noisy.env_state), jax.tree.leaves(clean.env_state),
+                    strict=True):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(clean.obs, twip.observe(clean.env_state))
+    err = np.asarray(noisy.obs - twip.observe(noisy.env_state))
+    assert err[0] != 0 and err[1] != 0 and err[2] == 0 and err[3] == 0
+    assert abs(err[0]) < 0.05 and abs(err[1]) < 0.5  # 5 sigma
+    # a test trial sees the robot as it is
+    np.testing.assert_array_equal(noisy_test.obs, clean_test.obs)
+
+
+def test_training_pushes_move_the_robot_in_training_trials_only():
+    clean, clean_test = _one_step()
+    # a push at every step (interval 1): the velocities jump, the positions do not
+    pushed, pushed_test = _one_step(train_push=0.05, train_push_interval=1)
+    assert float(pushed.env_state.theta_dot) != float(clean.env_state.theta_dot)
+    assert float(pushed.env_state.x_dot) != float(clean.env_state.x_dot)
+    for a, b in zip(jax.tree.leaves(pushed_test), jax.tree.leaves(clean_test), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("field,value", [("train_noise_theta", -0.1),
+                                         ("train_noise_theta_dot", 11.0),
+                                         ("train_push", -1.0), ("train_push_interval", 0)])
+def test_bad_training_perturbations_name_the_field(field, value):
+    cfg = C.preset("paper")
+    with pytest.raises(C.ConfigError, match=f"protocol.{field}"):
+        C.validate(replace(cfg, protocol=replace(cfg.protocol, **{field: value})))
+
+
+def test_training_perturbations_are_for_the_robots_only():
+    cfg = replace(C.Config(env="cartpole"), protocol=C.ProtocolConfig(train_push=0.01))
+    with pytest.raises(C.ConfigError, match="train_push"):
+        C.validate(cfg)
