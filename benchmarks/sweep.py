@@ -371,7 +371,7 @@ def check_run_options(args, cfgs: dict, n_runs: int):
                 pass  # not comparable: refused below as written with other options
         # a grid run's n_runs counts seeds x grid points: run_algo compares that one
         if meta is not None and (
-                meta.get("config") != json.loads(json.dumps(C.to_dict(cfg)))
+                not same_config(meta.get("config"), cfg)
                 or meta.get("seed") != int(args.seed)
                 or ("grid" not in meta and meta.get("n_runs") != n_runs)):
             raise UsageError(f"--resume: {out / 'checkpoints' / name} was written with other "
@@ -382,10 +382,24 @@ def check_run_options(args, cfgs: dict, n_runs: int):
 
 def _kept(old: dict | None, old_cfg, cfg, n_runs: int) -> bool:
     """Whether the interrupted sweep's results of this algorithm are kept by --resume."""
+
+    return old is not None and old.get("n_runs") == n_runs and same_config(old_cfg, cfg)
+
+
+def same_config(stored, cfg) -> bool:
+    """Whether a config a checkpoint or results.json stored (``to_dict``, through JSON) is
+    ``cfg``. A field the stored one lacks (added to the code since) counts as its default,
+    which is how the code behaved before the field existed: a sweep interrupted before an
+    upgrade resumes after it."""
     from imqelm_jax import config as C
 
-    return (old is not None and old.get("n_runs") == n_runs
-            and old_cfg == json.loads(json.dumps(C.to_dict(cfg))))
+    want = json.loads(json.dumps(C.to_dict(cfg)))
+    if stored == want:
+        return True
+    try:
+        return json.loads(json.dumps(C.to_dict(C.from_dict(stored)))) == want
+    except (C.ConfigError, KeyError, TypeError, AttributeError):
+        return False
 
 
 def _check_runs_file(path: Path) -> None:
@@ -534,7 +548,7 @@ def run_algo(cfg, n_runs: int, seed: int, progress: bool = True, ckpt_dir: Path 
     start = 0
     if resume and ckpt_dir is not None and checkpoint.latest(ckpt_dir) is not None:
         state, start, old = checkpoint.restore(ckpt_dir, state)
-        if old.get("config") != json.loads(json.dumps(meta["config"])) or \
+        if not same_config(old.get("config"), cfg) or \
                 old.get("seed") != seed or old.get("n_runs") != n_runs or \
                 old.get("grid") != meta.get("grid"):
             raise checkpoint.CheckpointError(

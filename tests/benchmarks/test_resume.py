@@ -73,3 +73,21 @@ def test_resume_with_other_frozen_eval_options_redoes_only_the_evaluation(tmp_pa
     a, b = before["algorithms"]["q-discrete"], after["algorithms"]["q-discrete"]
     for k in ("success", "failures", "steps", "trial_lengths"):
         assert a["per_run"][k] == b["per_run"][k], k
+
+
+def test_a_config_stored_before_a_field_existed_is_the_same_config():
+    """A field added to the code since a checkpoint was written counts as its default (the
+    code's behaviour before the field existed), so an interrupted sweep resumes after an
+    upgrade; a field at another value is another config."""
+    from dataclasses import replace
+
+    from imqelm_jax import config as C
+
+    cfg = C.preset("paper")
+    stored = json.loads(json.dumps(C.to_dict(cfg)))
+    assert sweep.same_config(stored, cfg)
+    del stored["protocol"]["train_push"], stored["agent"]["x_cost"]  # written before them
+    assert sweep.same_config(stored, cfg)
+    pushed = replace(cfg, protocol=replace(cfg.protocol, train_push=0.02))
+    assert not sweep.same_config(stored, pushed)
+    assert not sweep.same_config({"not": "a config"}, cfg) and not sweep.same_config(None, cfg)
