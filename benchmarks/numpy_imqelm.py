@@ -279,7 +279,7 @@ def run(n_steps: int, seed: int, cfg: Any = None, *, protocol: Any = None,
     proto = ProtocolConfig() if protocol is None else protocol
     if proto.randomise_params:
         raise NotImplementedError("the NumPy reference runs the nominal robot only")
-    if proto.train_noise_theta or proto.train_noise_theta_dot or proto.train_push:
+    if proto.perturbs_training:
         raise NotImplementedError("the NumPy reference runs unperturbed training only")
     params = replace(Params(), **dict(env_overrides))
     rng = np.random.default_rng(seed)

@@ -382,7 +382,6 @@ def check_run_options(args, cfgs: dict, n_runs: int):
 
 def _kept(old: dict | None, old_cfg, cfg, n_runs: int) -> bool:
     """Whether the interrupted sweep's results of this algorithm are kept by --resume."""
-
     return old is not None and old.get("n_runs") == n_runs and same_config(old_cfg, cfg)
 
 

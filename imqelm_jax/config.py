@@ -116,6 +116,16 @@ class ProtocolConfig:
     train_push: float = 0.0
     train_push_interval: int = 500
 
+    @property
+    def perturbs_training(self) -> bool:
+        """Whether training trials see noise or pushes (``train_noise_*``, ``train_push``)."""
+        return bool(self.train_noise_theta or self.train_noise_theta_dot or self.train_push)
+
+
+#: protocol fields that act on the robot's parameters or state: 0 unless env is a robot
+ROBOT_ONLY = ("randomise_params", "test_randomise", "train_noise_theta",
+              "train_noise_theta_dot", "train_push")
+
 
 @dataclass(frozen=True)
 class Config:
@@ -242,18 +252,12 @@ def validate(cfg: Config) -> Config:
     if not isinstance(cfg.protocol, ProtocolConfig):
         raise ConfigError(f"protocol must be a ProtocolConfig, got {type(cfg.protocol).__name__}")
     validate_protocol(cfg.protocol)
-    if cfg.protocol.test_randomise and cfg.env not in ("twip", "nxtway"):
-        raise ConfigError("protocol.test_randomise must be 0 unless env is a robot "
-                          f"(twip, nxtway), got env {cfg.env!r}")
-    pr = cfg.protocol
-    if (pr.train_noise_theta or pr.train_noise_theta_dot or pr.train_push) and \
-            cfg.env not in ("twip", "nxtway"):
-        raise ConfigError("protocol.train_noise_theta, train_noise_theta_dot and train_push "
-                          f"must be 0 unless env is a robot (twip, nxtway), got env {cfg.env!r}")
-    if cfg.protocol.randomise_params and cfg.env not in ("twip", "nxtway"):
-        raise ConfigError("protocol.randomise_params must be 0 unless env is a robot "
-                          "(twip, nxtway: it scales the robot's m, L, R, friction); "
-                          f"got env {cfg.env!r}")
+    if cfg.env not in ("twip", "nxtway"):
+        for name in ROBOT_ONLY:
+            if getattr(cfg.protocol, name):
+                raise ConfigError(f"protocol.{name} must be 0 unless env is a robot (twip, "
+                                  "nxtway: it acts on the robot's parameters or state); "
+                                  f"got env {cfg.env!r}")
     if cfg.agent.solve_every > cfg.protocol.chunk_steps or (
         cfg.protocol.chunk_steps % cfg.agent.solve_every
     ):

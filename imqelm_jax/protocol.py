@@ -103,11 +103,19 @@ def env_params(cfg: Config):
     return env, params
 
 
+def _stream_key(key, stream, index):
+    """Draw ``index`` of run ``key``'s key stream ``stream`` (the streams drawn by index:
+    1 the training trials' initial states, 2 the chunks, 5 the sensors' noise, 6 the test
+    trials' initial states, 7 the test trials' robots, 8 the training noise, 9 the
+    training pushes, by step)."""
+    return jax.random.fold_in(jax.random.fold_in(key, stream), index)
+
+
 def _reset_key(key, index, stream=1):
     """The initial state's key: training trial ``index`` (the fall count) on stream 1, test
     trial ``index`` of the success test on stream 6 (so that the training trials start
     where they would without the test)."""
-    return jax.random.fold_in(jax.random.fold_in(key, stream), index)
+    return _stream_key(key, stream, index)
 
 
 def _scaled_robot(key, w, params):
@@ -147,7 +155,7 @@ def test_params(key: chex.PRNGKey, j, cfg: Config, params):
     the body mass, axle-to-CoM distance, wheel radius and friction each scaled by its own
     factor uniform in ``[1 - w, 1 + w]``, drawn from ``fold_in(key, 7, j)``, so that a
     controller passes the test only if it balances robots it was not trained on."""
-    return _scaled_robot(jax.random.fold_in(jax.random.fold_in(key, 7), j),
+    return _scaled_robot(_stream_key(key, 7, j),
                          cfg.protocol.test_randomise, params)
 
 
@@ -222,17 +230,17 @@ def _advance(rs: RunState, u: chex.Array, cfg: Config, params, agent_lib):
     force = level_to_force(level, params)
     # a fresh key a step for the sensors' noise (envs.twip.measure); ideal sensors ignore it,
     # and the unused draw is compiled away
-    step_key = jax.random.fold_in(jax.random.fold_in(rs.key, 5), rs.t)
+    step_key = _stream_key(rs.key, 5, rs.t)
     env_state = rs.env_state
     if p.train_push > 0:  # a blow before this step's dynamics, in training trials only
-        pu = jax.random.uniform(jax.random.fold_in(jax.random.fold_in(rs.key, 9), rs.t), (2,))
+        pu = jax.random.uniform(_stream_key(rs.key, 9, rs.t), (2,))
         hit = (pu[0] * p.train_push_interval < 1.0) & ~testing
         impulse = jnp.where(hit, jnp.where(pu[1] < 0.5, -p.train_push, p.train_push), 0.0)
         env_state = twip.push(env_state, impulse, params)
     next_obs, next_env_state, r_ex, fell, info = env.step(step_key, env_state, force, params)
     seen_obs = next_obs
-    if p.train_noise_theta > 0 or p.train_noise_theta_dot > 0:  # training trials only
-        z = jax.random.normal(jax.random.fold_in(jax.random.fold_in(rs.key, 8), rs.t), (2,))
+    if p.train_noise_theta or p.train_noise_theta_dot:  # training trials only
+        z = jax.random.normal(_stream_key(rs.key, 8, rs.t), (2,))
         noise = jnp.stack([p.train_noise_theta * z[0], p.train_noise_theta_dot * z[1]])
         noise = jnp.where(testing, 0.0, noise)
         seen_obs = next_obs.at[:2].add(noise.astype(next_obs.dtype))
@@ -443,7 +451,7 @@ def _chunk(rs: RunState, chunk_index: chex.Array, cfg: Config, params,
     run_cfg = lambda r: _run_cfg(cfg, r.hyper)  # noqa: E731  this run's traced values
 
     def draws(key):
-        ck = jax.random.fold_in(jax.random.fold_in(key, 2), chunk_index)
+        ck = _stream_key(key, 2, chunk_index)
         us = jax.random.uniform(jax.random.fold_in(ck, 0), (n_solves, a_cfg.solve_every))
         return us, jax.random.split(jax.random.fold_in(ck, 1), n_solves)
 

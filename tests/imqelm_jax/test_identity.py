@@ -26,7 +26,7 @@ def reference():
 
 
 @pytest.mark.parametrize("algo", fixture.ALGOS)
-def test_per_run_results_identical_to_the_fixture(algo, reference):
+def test_per_run_results_identical_to_the_fixture(algo):
     got = fixture.run(algo)
     refs = fixture.references(algo)
     for ref in refs:

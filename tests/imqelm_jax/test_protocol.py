@@ -230,7 +230,6 @@ def test_success_test_freezes_a_block_solving_learner():
 def _one_step(**proto):
     """One step of run 0 of the paper preset with ``proto``, in a training trial and (the
     same state) in a test trial: the two new run states."""
-    from envs import twip  # noqa: F401
     from imqelm_jax import algorithms
 
     cfg = C.preset("paper")
