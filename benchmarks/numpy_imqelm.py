@@ -181,7 +181,7 @@ class Agent:
                                                                       * f_n))
         v_next = self.v_fall if terminal else v_boot
         big_r = self.xi * math.tanh(0.5 * c.lam * v_next) + c.eta * r_ex  # eqs. 1, 6
-        lam = c.critic_forgetting
+        lam = _forgetting(self.q_p, c.critic_forgetting, c.critic_trace_cap, c.ridge)
         if c.critic == "rls":
             q_sa = float(x_sa @ vec)
             y = q_sa + c.kappa * (big_r + c.gamma * v_next - q_sa)  # eq. 7
@@ -209,7 +209,9 @@ class Agent:
         else:
             a_star = float(self.levels[np.argmax((self.levels - abar2) * f_s)])
         a_star = min(max(a_star, -c.actor_clip), c.actor_clip)
-        a_beta, a_p = _rls(self.a_beta, self.a_p, h_a, a_star, c.actor_forgetting)
+        a_beta, a_p = _rls(self.a_beta, self.a_p, h_a, a_star,
+                           _forgetting(self.a_p, c.actor_forgetting, c.actor_trace_cap,
+                                       c.ridge))
         self.q_vec, self.q_p, self.q_b, self.a_beta, self.a_p = q_vec, q_p, q_b, a_beta, a_p
 
     def observe(self, obs, action: int, r_ex: float, next_obs, terminal: bool) -> None:
@@ -243,6 +245,11 @@ class Agent:
     def q_beta(self) -> np.ndarray:
         """The evaluation ELM's output weights in ``elm.ELM.beta``'s layout ``(k, 2)``."""
         return np.stack([self.q_vec[: self.k], self.q_vec[self.k:]], axis=1)
+
+
+def _forgetting(p: np.ndarray, factor: float, cap: float, ridge: float) -> float:
+    """``imqelm._forgetting``: 1 while the trace of ``p`` exceeds ``cap`` times its prior's."""
+    return 1.0 if cap and np.trace(p) > cap * p.shape[0] / ridge else factor
 
 
 def _rls(beta: np.ndarray, p: np.ndarray, h: np.ndarray, t: float, forgetting: float):

@@ -338,8 +338,8 @@ def profile_block(n_seeds: int, seed: int = 0, repeats: int = 3,
 
     def variant(**stubs):
         # store and solve are optional (an online learner has neither)
-        names = ("act", "observe", "on_failure", "end_trial", "needs_redraw", "redraw",
-                 "store", "solve")
+        names = ("act", "act_greedy", "observe", "on_failure", "end_trial", "needs_redraw",
+                 "redraw", "store", "solve")
         return types.SimpleNamespace(**{**{n: getattr(lib, n) for n in names
                                            if hasattr(lib, n)}, **stubs})
 

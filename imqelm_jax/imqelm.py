@@ -135,6 +135,14 @@ class IMQELMConfig:
     # fixed point of the eq. 4 backup over the samples (recursive LSTD, Bradtke & Barto 1996)
     critic: str = "lstd"
     actor_forgetting: float = 0.999
+    # forgetting is suspended at a step where the inverse's trace exceeds cap times its
+    # prior's (P_0 = I / ridge; 0: always forget). With forgetting below 1 and inputs that
+    # barely move (a robot balancing near the upright), P grows as forgetting^-t in the
+    # directions the data do not excite (covariance wind-up: 0.999^-15000 ~ 3e6), so that
+    # the next excursion moves the weights by far more than its error warrants
+    # (bounded-trace forgetting; docs/learning.md measures it)
+    critic_trace_cap: float = 0.0
+    actor_trace_cap: float = 0.0
     actor_target: str = "gradient"  # "gradient": u + actor_step F; "greedy": argmax_a Q
     actor_step: float = 1.0
     actor_clip: float = 2.0  # |u*| <= this
@@ -210,6 +218,8 @@ def validate(cfg: IMQELMConfig, prefix: str = "agent.") -> IMQELMConfig:
     _check_number(p + "critic_forgetting", cfg.critic_forgetting, 0.0, 1.0, lo_open=True)
     _check_number(p + "actor_forgetting", cfg.actor_forgetting, 0.0, 1.0, lo_open=True)
     _check_choice(p + "critic", cfg.critic, ("rls", "lstd"))
+    _check_number(p + "critic_trace_cap", cfg.critic_trace_cap, 0.0, 1e12)
+    _check_number(p + "actor_trace_cap", cfg.actor_trace_cap, 0.0, 1e12)
     _check_choice(p + "actor_target", cfg.actor_target, ("gradient", "greedy"))
     _check_choice(p + "bootstrap", cfg.bootstrap, ("mean", "max"))
     _check_int(p + "noise_hold", cfg.noise_hold, 1, 1_000_000)
@@ -406,6 +416,14 @@ def _reward(v_next, v_prev, r_ex, cfg: IMQELMConfig):
     return h, motivation.reward(h_in, r_ex, cfg.effective_xi, cfg.eta)
 
 
+def _forgetting(p, factor, cap, ridge):
+    """The forgetting factor of a step: ``factor``, or 1 where ``cap`` > 0 and the trace of
+    the inverse ``p`` (k, k) exceeds ``cap`` times its prior's, ``k / ridge``."""
+    if not cap:
+        return factor
+    return jnp.where(jnp.trace(p) > cap * p.shape[0] / ridge, 1.0, factor)
+
+
 def _learn(state: IMQELMState, obs, level, r_ex, next_obs, terminal, cfg: IMQELMConfig):
     """One recursive closed-form solve of each ELM for the transition ``(s, a, r, s')``
     (``level`` the applied force level). Returns the updated state (learned parts only)
@@ -423,10 +441,12 @@ def _learn(state: IMQELMState, obs, level, r_ex, next_obs, terminal, cfg: IMQELM
     v_fall = _fall_value(cfg)
     v_next = jnp.where(terminal, v_fall, v_boot)
     h, big_r = _reward(v_next, v_prev, _external(r_ex, next_obs, cfg), cfg)
+    c_forget = _forgetting(state.q_rls.p, cfg.critic_forgetting, cfg.critic_trace_cap,
+                           cfg.ridge)
     if cfg.critic == "rls":
         # eq. 7 (with eq. 6's R); the bootstrap after a fall is the fallen robot's value
         y = q_sa + cfg.kappa * (big_r + cfg.gamma * v_next - q_sa)
-        q_rls = elm.rls_update_one(state.q_rls, x_sa, y[None], cfg.critic_forgetting)
+        q_rls = elm.rls_update_one(state.q_rls, x_sa, y[None], c_forget)
         q = state.q._replace(beta=q_beta(q_rls.beta[:, 0], k))
     else:
         # LSTD: A = sum phi (phi - gamma phi')^T + ridge I, b = sum phi R; A^-1 (p) by
@@ -434,25 +454,30 @@ def _learn(state: IMQELMState, obs, level, r_ex, next_obs, terminal, cfg: IMQELM
         x_next = phi(q_features(state.q, next_obs, abar_n, cfg), jnp.zeros(()))
         x_next = jnp.where(terminal, 0.0, x_next)
         r_eff = big_r + jnp.where(terminal, cfg.gamma * v_fall, 0.0)
-        inv = state.q_rls.p / cfg.critic_forgetting
+        inv = state.q_rls.p / c_forget
         v = x_sa - cfg.gamma * x_next
         iu = inv @ x_sa
         vi = v @ inv
         inv = inv - jnp.outer(iu, vi) / (1.0 + vi @ x_sa)
-        b = cfg.critic_forgetting * state.q_rls.beta[:, 0] + x_sa * r_eff
+        b = c_forget * state.q_rls.beta[:, 0] + x_sa * r_eff
         q_rls = elm.RLSState(beta=b[:, None], p=inv)
         q = state.q._replace(beta=q_beta(vec + cfg.kappa * (inv @ b - vec), k))
 
     # the improved action at s_t, read off the updated evaluation ELM (eq. 8)
+    # (the action ELM has not changed, so abar(s) is the one above: not computed again)
     h_a = elm.features(state.actor, _actor_scale(obs, cfg), cfg.activation)
     u_now = jnp.sum(h_a * state.actor.beta[:, 0])
-    _, f_s, abar = evaluation(q, state.actor, state.sigma, obs, cfg)
+    f_s = cfg.f_scale * elm.predict(
+        q, jnp.concatenate([_scale(obs, cfg), cfg.action_input_gain * abar[None]]),
+        cfg.activation)[1]
     if cfg.actor_target == "gradient":
         a_star = u_now + cfg.actor_step * f_s
     else:
         a_star = levels[jnp.argmax((levels - abar) * f_s)]
     a_star = jnp.clip(a_star, -cfg.actor_clip, cfg.actor_clip)
-    a_rls = elm.rls_update_one(state.actor_rls, h_a, a_star[None], cfg.actor_forgetting)
+    a_forget = _forgetting(state.actor_rls.p, cfg.actor_forgetting, cfg.actor_trace_cap,
+                           cfg.ridge)
+    a_rls = elm.rls_update_one(state.actor_rls, h_a, a_star[None], a_forget)
     actor = state.actor._replace(beta=a_rls.beta)
     new = state._replace(q=q, actor=actor, q_rls=q_rls, actor_rls=a_rls)
     diag = (v_next, h, big_r, motivation.td_error(r_ex, v_next, v_prev, cfg.gamma), u_now,

@@ -45,6 +45,8 @@ CONFIGS = {
     # and on obs_scale (empty), whatever the preset's default
     "actor-obs-scale": {"actor_obs_scale": (0.1, 1.0, 1.0, 1.0)},
     "actor-on-obs-scale": {"actor_obs_scale": ()},
+    # caps every trace exceeds (forgetting suspended) and none reaches
+    "trace-caps": {"critic_trace_cap": 1e-9, "actor_trace_cap": 1e9},
 }
 
 

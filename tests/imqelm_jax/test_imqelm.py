@@ -105,6 +105,35 @@ def test_potential_form_shapes_with_gamma_h_next_minus_h_now():
         np.testing.assert_array_equal(x, y)
 
 
+def test_trace_cap_suspends_forgetting_while_the_inverse_is_large():
+    """critic_trace_cap / actor_trace_cap: a step forgets only while the inverse's trace is
+    at most cap times its prior's; a cap every trace exceeds is forgetting 1, one none
+    reaches the default."""
+    rng = np.random.default_rng(0)
+    steps = [(jnp.asarray(rng.normal(0, 0.02, 4), jnp.float32), jnp.asarray(int(rng.integers(21))),
+              jnp.asarray(-1.0), jnp.asarray(rng.normal(0, 0.02, 4), jnp.float32))
+             for _ in range(20)]
+
+    def learned(**kw):
+        cfg = _cfg(**kw)
+        st = imqelm.init(jax.random.PRNGKey(0), cfg)
+        for s, a, r, s2 in steps:
+            st, _, _ = imqelm.observe(st, s, a, r, s2, jnp.asarray(False), jnp.asarray(True), cfg)
+        return st
+
+    tiny = learned(critic_trace_cap=1e-9, actor_trace_cap=1e-9)
+    one = learned(critic_forgetting=1.0, actor_forgetting=1.0)
+    huge = learned(critic_trace_cap=1e9, actor_trace_cap=1e9)
+    forget = learned(critic_forgetting=0.9, actor_forgetting=0.9)
+    default = learned(critic_forgetting=0.9, actor_forgetting=0.9, critic_trace_cap=1e9,
+                      actor_trace_cap=1e9)
+    for x, y in zip(jax.tree.leaves(tiny), jax.tree.leaves(one), strict=True):
+        np.testing.assert_allclose(x, y, rtol=1e-6)
+    for x, y in zip(jax.tree.leaves(default), jax.tree.leaves(forget), strict=True):
+        np.testing.assert_allclose(x, y, rtol=1e-6)
+    assert not np.allclose(huge.actor_rls.p, one.actor_rls.p)
+
+
 def test_x_cost_is_taken_from_r_where_the_state_reached_is_off_x_band():
     """x_cost: R's external part is r - x_cost where |x'| >= x_band (the same for the
     mirrored transition, whose x' is -x'); 0 leaves the paper's r and the same learner."""
@@ -180,7 +209,9 @@ def test_redraw_when_stuck_gives_new_hidden_layers():
                                          ("learn", "yes"), ("fall_scale", -1.0),
                                          ("im_form", "shaped"), ("solver", "lsq"),
                                          ("window", 0), ("window_iters", 0),
-                                         ("x_cost", -1.0), ("x_band", 0.0)])
+                                         ("x_cost", -1.0), ("x_band", 0.0),
+                                         ("critic_trace_cap", -1.0),
+                                         ("actor_trace_cap", -0.5)])
 def test_bad_config_names_the_field(field, value):
     with pytest.raises(C.ConfigError, match=f"agent.{field}"):
         imqelm.validate(_cfg(**{field: value}))
