@@ -112,6 +112,7 @@ class Agent:
         self.t = 0
         self.lengths = np.zeros(cfg.stuck_history, np.int64)
         self.redraws = 0
+        self.kept = None  # keep_after: both ELMs as a long trial had them
         self._noise = 0.0
         self.set_weights(hidden)
 
@@ -230,6 +231,12 @@ class Agent:
                 self.q_vec, self.q_p, self.q_b, self.a_beta, self.a_p = saved
         self.trial_t += 1
         self.t += 1
+        if self.cfg.keep_after and self.trial_t == self.cfg.keep_after:
+            self.kept = tuple(np.copy(a) for a in self._learned())
+
+    def _learned(self) -> tuple:
+        return (self.w_q, self.b_q, self.w_a, self.b_a, self.q_vec, self.q_b, self.q_p,
+                self.a_beta, self.a_p)
 
     def on_failure(self) -> None:
         c = self.cfg
@@ -237,7 +244,13 @@ class Agent:
         self.trial_t = 0
         self.sigma = max(self.sigma * c.noise_decay, c.min_noise)
         if c.reinit_when_stuck and np.all(np.abs(np.diff(self.lengths)) <= c.stuck_diff):
-            self.set_weights(draw(self.rng, c))
+            hidden = draw(self.rng, c)  # drawn either way, as imqelm.redraw splits its key
+            if self.kept is None:
+                self.set_weights(hidden)
+            else:  # keep_after: the kept ELMs restored, once
+                (self.w_q, self.b_q, self.w_a, self.b_a, self.q_vec, self.q_b, self.q_p,
+                 self.a_beta, self.a_p) = self.kept
+                self.kept = None
             self.lengths = np.zeros_like(self.lengths)
             self.redraws += 1
 

@@ -356,11 +356,15 @@ def _realistic() -> Config:
     sensors, starts within +-0.15 rad), the closed-form IM-Q-ELM with one change measured
     for it (docs/learning.md): 21 force levels over +-25 % of the battery-limited force
     (+-4.7 N) instead of bang-bang at the limit (19 N), which no controller survives with
-    these sensors (a bang-bang LQR sign: 0 of 256 trials)."""
+    these sensors (a bang-bang LQR sign: 0 of 256 trials); and the ELMs of a trial that
+    reached 1000 steps kept, so that a stall restores them once before a fresh draw
+    (``keep_after``: on this robot the runs that failed lost such draws to two short
+    trials; 256 seeds: 98.4 % against 94.1 %, docs/realistic.md)."""
     from imqelm_jax import imqelm
 
     levels = tuple(round(0.025 * i, 3) for i in range(-10, 11))
-    return Config(algo="im-q-elm", env="nxtway", agent=imqelm.IMQELMConfig(force_levels=levels),
+    return Config(algo="im-q-elm", env="nxtway",
+                  agent=imqelm.IMQELMConfig(force_levels=levels, keep_after=1000),
                   protocol=_TESTED)
 
 

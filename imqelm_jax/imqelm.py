@@ -160,6 +160,11 @@ class IMQELMConfig:
     # ... and all of them shorter than this: a run whose trials last long is learning, and
     # its ELMs are kept even when those trials are alike
     stuck_max_len: int = 1_000_000_000
+    # > 0: when a trial reaches keep_after steps, both ELMs as they are then (output
+    # weights and inverses) are kept; the next stall restores them, once, instead of a
+    # fresh random draw (a draw that balanced that long is not thrown away for two short
+    # trials after it; 0: every stall draws anew)
+    keep_after: int = 0
     # "recursive": one rank-one closed-form update of each ELM a step (above);
     # "window": no per-step update; at the end of every block of solve_every steps both
     # ELMs are solved in batch form over a replay window of the latest ``window``
@@ -237,6 +242,7 @@ def validate(cfg: IMQELMConfig, prefix: str = "agent.") -> IMQELMConfig:
     _check_int(p + "stuck_history", cfg.stuck_history, 2, 1000)
     _check_int(p + "stuck_diff", cfg.stuck_diff, 0, 1_000_000)
     _check_int(p + "stuck_max_len", cfg.stuck_max_len, 1, 1_000_000_000)
+    _check_int(p + "keep_after", cfg.keep_after, 0, 1_000_000_000)
     _check_int(p + "solve_every", cfg.solve_every, 1, 1_000_000)
     _check_choice(p + "solver", cfg.solver, ("recursive", "window"))
     _check_int(p + "window", cfg.window, 1, 1_000_000)
@@ -258,6 +264,17 @@ class IMQELMState(NamedTuple):
     lengths: chex.Array  # (stuck_history,) int32 latest trials' lengths, oldest first
     key: chex.PRNGKey  # for the re-draws
     buf: Window | None = None  # the replay window (solver "window" only)
+    kept: Kept | None = None  # the ELMs kept from a long trial (keep_after > 0 only)
+
+
+class Kept(NamedTuple):
+    """Both ELMs as a trial that reached ``keep_after`` steps had them."""
+
+    q: elm.ELM
+    actor: elm.ELM
+    q_rls: elm.RLSState
+    actor_rls: elm.RLSState
+    has: chex.Array  # bool: a kept state waits to be restored
 
 
 class Window(NamedTuple):
@@ -303,7 +320,9 @@ def init(key: chex.PRNGKey, cfg: IMQELMConfig) -> IMQELMState:
                        trial_t=jnp.zeros((), jnp.int32), t=jnp.zeros((), jnp.int32),
                        sigma=jnp.asarray(cfg.actor_noise, jnp.float32),
                        lengths=jnp.zeros((cfg.stuck_history,), jnp.int32), key=kr,
-                       buf=_window(cfg) if cfg.solver == "window" else None)
+                       buf=_window(cfg) if cfg.solver == "window" else None,
+                       kept=Kept(q, actor, q_rls, a_rls, jnp.zeros((), bool))
+                       if cfg.keep_after else None)
 
 
 # ------------------------------------------------------------------ evaluation and policy
@@ -504,6 +523,11 @@ def observe(state: IMQELMState, obs, action, r_ex, next_obs, terminal, active,
               & jnp.all(jnp.isfinite(new.actor_rls.p)))
     new = jax.tree.map(lambda a, b: jnp.where(finite & cfg.learn, a, b), new, state)
     new = new._replace(trial_t=state.trial_t + 1, t=state.t + 1)
+    if cfg.keep_after:
+        keep = new.trial_t == cfg.keep_after
+        kept = Kept(new.q, new.actor, new.q_rls, new.actor_rls, jnp.ones((), bool))
+        new = new._replace(kept=jax.tree.map(lambda a, b: jnp.where(keep, a, b), kept,
+                                             state.kept))
     new = jax.tree.map(lambda a, b: jnp.where(active, a, b), new, state)
     info = StepInfo(v=v_next.astype(f32), h=h.astype(f32), big_r=big_r.astype(f32),
                     td=td.astype(f32), r_in=motivation.internal_error(u_now, a_star).astype(f32))
@@ -653,8 +677,14 @@ def redraw(state: IMQELMState, cfg: IMQELMConfig) -> IMQELMState:
     per run)."""
     key, sub = jax.random.split(state.key)
     q, actor, q_rls, a_rls = _draw(sub, cfg)
+    kept = state.kept
+    if cfg.keep_after:  # a kept state is restored (once) instead of the fresh draw
+        pick = lambda a, b: jax.tree.map(lambda x, y: jnp.where(kept.has, x, y), a, b)  # noqa: E731
+        q, actor = pick(kept.q, q), pick(kept.actor, actor)
+        q_rls, a_rls = pick(kept.q_rls, q_rls), pick(kept.actor_rls, a_rls)
+        kept = kept._replace(has=jnp.zeros((), bool))
     return state._replace(q=q, actor=actor, q_rls=q_rls, actor_rls=a_rls, key=key,
-                          lengths=jnp.zeros_like(state.lengths))
+                          lengths=jnp.zeros_like(state.lengths), kept=kept)
 
 
 def on_failure(state: IMQELMState, active, cfg: IMQELMConfig) -> IMQELMState:

@@ -135,6 +135,26 @@ def test_a_stuck_run_redraws_both_elms():
     assert not np.array_equal(np.asarray(new.q.w), np.asarray(st.q.w))
 
 
+def test_keep_after_restores_the_kept_elms_once_as_imqelm_does():
+    cfg = I.IMQELMConfig(stuck_history=2, stuck_diff=10, keep_after=2)
+    ag = N.Agent(cfg, N.draw(np.random.default_rng(0), cfg), np.random.default_rng(1))
+    for _ in range(4):
+        ag.observe(np.full(4, 0.01), 3, -1.0, np.full(4, 0.02), False)
+        if ag.trial_t == 2:
+            want = (ag.w_q.copy(), ag.a_beta.copy(), ag.q_p.copy())
+    assert not np.array_equal(ag.a_beta, want[1])
+    for length in (50, 55):  # [0, 50], then [50, 55]: a stall
+        ag.trial_t = length
+        ag.on_failure()
+    assert ag.redraws == 1 and ag.kept is None
+    for a, b in zip((ag.w_q, ag.a_beta, ag.q_p), want, strict=True):
+        np.testing.assert_array_equal(a, b)
+    for length in (50, 55):  # the next stall draws anew
+        ag.trial_t = length
+        ag.on_failure()
+    assert ag.redraws == 2 and not np.array_equal(ag.w_q, want[0])
+
+
 def test_a_short_protocol_run_is_a_function_of_its_seed():
     a = N.run(1500, seed=4)
     b = N.run(1500, seed=4)

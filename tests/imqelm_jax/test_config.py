@@ -92,10 +92,13 @@ def test_realistic_preset_is_the_paper_learner_on_the_built_robot():
     assert (real.algo, real.env) == ("im-q-elm", "nxtway")
     levels = real.agent.force_levels
     assert len(levels) == 21 and max(levels) == 0.25 and min(levels) == -0.25
-    assert replace(real.agent, force_levels=paper.agent.force_levels) == paper.agent
-    # its ablation and its control keep the robot and the action set
+    # ... and a long trial's ELMs kept for the next stall
+    assert real.agent.keep_after == 1000 and paper.agent.keep_after == 0
+    assert replace(real.agent, force_levels=paper.agent.force_levels, keep_after=0) == paper.agent
+    # its ablation and its control keep the robot, the action set and the re-draw rule
     for algo in ("q-elm", "random-search"):
         cfg = C.for_algo(real, algo)
         assert cfg.env == "nxtway" and cfg.agent.force_levels == levels
+        assert cfg.agent.keep_after == 1000
     # domain randomisation scales the robot, so it is allowed on both robots
     C.validate(replace(real, protocol=replace(real.protocol, randomise_params=0.1)))

@@ -134,6 +134,36 @@ def test_trace_cap_suspends_forgetting_while_the_inverse_is_large():
     assert not np.allclose(huge.actor_rls.p, one.actor_rls.p)
 
 
+def test_keep_after_keeps_a_long_trials_elms_and_a_stall_restores_them_once():
+    """keep_after = n: the ELMs as they are when a trial reaches n steps are kept; the next
+    re-draw restores them instead of drawing anew, the one after that draws anew."""
+    cfg = _cfg(keep_after=3)
+    assert imqelm.init(jax.random.PRNGKey(0), _cfg()).kept is None
+    st = imqelm.init(jax.random.PRNGKey(0), cfg)
+    assert not bool(st.kept.has)
+    s = jnp.asarray([0.01, -0.1, 0.0, 0.05], jnp.float32)
+    args = (jnp.asarray(1), jnp.asarray(-1.0), s * 1.1, jnp.asarray(False), jnp.asarray(True))
+    for i in range(5):
+        st, _, _ = imqelm.observe(st, s, *args, cfg)
+        if i == 2:
+            at_three = st
+    assert bool(st.kept.has)
+    np.testing.assert_array_equal(st.kept.actor.beta, at_three.actor.beta)
+    np.testing.assert_array_equal(st.kept.q_rls.p, at_three.q_rls.p)
+    assert not np.array_equal(st.actor.beta, at_three.actor.beta)  # it went on learning
+    back = imqelm.redraw(st, cfg)
+    np.testing.assert_array_equal(back.actor.beta, at_three.actor.beta)
+    np.testing.assert_array_equal(back.q.w, at_three.q.w)
+    np.testing.assert_array_equal(back.q_rls.beta, at_three.q_rls.beta)
+    assert not bool(back.kept.has)
+    fresh = imqelm.redraw(back, cfg)
+    assert not np.array_equal(fresh.q.w, back.q.w)
+    # without keep_after the same key draws the same fresh ELMs
+    plain = imqelm.redraw(st._replace(kept=None), _cfg())
+    np.testing.assert_array_equal(imqelm.redraw(back._replace(kept=None), _cfg()).q.w, fresh.q.w)
+    assert not np.array_equal(plain.q.w, at_three.q.w)
+
+
 def test_x_cost_is_taken_from_r_where_the_state_reached_is_off_x_band():
     """x_cost: R's external part is r - x_cost where |x'| >= x_band (the same for the
     mirrored transition, whose x' is -x'); 0 leaves the paper's r and the same learner."""
@@ -210,7 +240,7 @@ def test_redraw_when_stuck_gives_new_hidden_layers():
                                          ("im_form", "shaped"), ("solver", "lsq"),
                                          ("window", 0), ("window_iters", 0),
                                          ("x_cost", -1.0), ("x_band", 0.0),
-                                         ("critic_trace_cap", -1.0),
+                                         ("critic_trace_cap", -1.0), ("keep_after", -1),
                                          ("actor_trace_cap", -0.5)])
 def test_bad_config_names_the_field(field, value):
     with pytest.raises(C.ConfigError, match=f"agent.{field}"):
