@@ -8,6 +8,7 @@ continuing from a checkpoint gives the same result as never stopping.
 
 from __future__ import annotations
 
+import ast
 import contextlib
 import hashlib
 import json
@@ -99,12 +100,41 @@ def _stored(tree):
 
 
 def _rebuilt(template, restored):
-    """``restored`` (what :func:`_stored` kept) in the structure of ``template``."""
+    """``restored`` (what :func:`_stored` kept, as nested dicts) in the structure of
+    ``template``: a field it lacks is None."""
     if isinstance(template, tuple) and hasattr(template, "_asdict"):
-        return type(template)(**{k: restored.get(k) for k in template._fields})
-    if isinstance(template, dict):
-        return {k: restored.get(k) for k in template}
+        return type(template)(**{k: _rebuilt(v, restored.get(k)) if restored is not None
+                                 else None for k, v in template._asdict().items()})
+    if isinstance(template, dict) and isinstance(restored, dict):
+        return {k: _rebuilt(v, restored.get(k)) for k, v in template.items()}
     return restored
+
+
+def _disk_paths(step_dir: Path) -> set[tuple[str, ...]] | None:
+    """The key paths of the stored state's leaves (orbax's ``_METADATA``), None if it
+    cannot be read (orbax's own checks then speak)."""
+    try:
+        tree = json.loads((step_dir / "state" / "_METADATA").read_text())["tree_metadata"]
+        return {tuple(ast.literal_eval(k)) for k in tree}
+    except (OSError, ValueError, KeyError, TypeError, SyntaxError):
+        return None
+
+
+def _fitted(template, paths, prefix=()):
+    """``template`` as nested dicts (NamedTuples too), without the optional parts (None)
+    that the stored state does not have: a field added to a state after a checkpoint was
+    written (None where it is not used, such as ``IMQELMState.kept``) restores from it as
+    None."""
+    if isinstance(template, tuple) and hasattr(template, "_asdict"):
+        template = template._asdict()
+    if not isinstance(template, dict):
+        return template
+    out = {}
+    for k, v in template.items():
+        if v is None and paths is not None and (*prefix, k) not in paths:
+            continue
+        out[k] = _fitted(v, paths, (*prefix, k))
+    return out
 
 
 def save(directory: Path, state, next_chunk: int, meta: dict[str, Any]) -> None:
@@ -206,7 +236,8 @@ def restore(directory: Path, template) -> tuple[Any, int, dict]:
         if meta.get("format") != FORMAT or meta.get("version") != VERSION:
             raise CheckpointError(f"{directory}: not a {FORMAT} v{VERSION} checkpoint (found "
                                   f"{meta.get('format')} v{meta.get('version')})")
-        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, _stored(template))
+        fitted = _fitted(_stored(template), _disk_paths(directory / str(step)))
+        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, fitted)
         out = mngr.restore(step, args=ocp.args.Composite(
             state=ocp.args.StandardRestore(abstract)))
     except CheckpointError:

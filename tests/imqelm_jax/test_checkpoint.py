@@ -59,6 +59,38 @@ def test_a_state_with_the_success_test_round_trips(tmp_path):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+def test_a_nested_optional_field_added_later_restores_as_none(tmp_path):
+    """A field added to the agent's state after a checkpoint was written (IMQELMState.kept,
+    None unless keep_after > 0): the older checkpoint restores into today's state with it
+    None; with keep_after the field round-trips."""
+    from collections import namedtuple
+    from dataclasses import replace
+
+    from imqelm_jax import config as C
+
+    cfg = C.preset("paper")
+    cfg = replace(cfg, protocol=replace(cfg.protocol, success_steps=100, max_failures=5,
+                                        chunk_steps=256, trace_steps=16, max_steps=512))
+    keys = jax.random.split(jax.random.PRNGKey(2), 2)
+    for keep in (0, 50):
+        c = replace(cfg, agent=replace(cfg.agent, keep_after=keep))
+        runner = P.make_runner(c)
+        st = P.run_batch(runner, keys)
+        assert (st.agent.kept is None) == (keep == 0)
+        checkpoint.save(tmp_path / f"new{keep}", st, 1, {})
+        back, _, _ = checkpoint.restore(tmp_path / f"new{keep}", runner.init(keys))
+        for a, b in zip(jax.tree.leaves(st), jax.tree.leaves(back), strict=True):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    fields = [f for f in type(st.agent)._fields if f != "kept"]
+    old_agent = namedtuple("IMQELMState", fields)(**{f: getattr(st.agent, f) for f in fields})
+    checkpoint.save(tmp_path / "old", st._replace(agent=old_agent), 1, {})
+    runner = P.make_runner(cfg)
+    back, _, _ = checkpoint.restore(tmp_path / "old", runner.init(keys))
+    assert type(back.agent) is type(st.agent) and back.agent.kept is None
+    np.testing.assert_array_equal(np.asarray(back.agent.actor.beta),
+                                  np.asarray(st.agent.actor.beta))
+
+
 def test_missing_checkpoint_names_the_folder(tmp_path):
     with pytest.raises(checkpoint.CheckpointError, match="no finished checkpoint"):
         checkpoint.restore(tmp_path / "nothing", {"x": jnp.zeros(2)})
