@@ -92,6 +92,10 @@ def _phi_cdf(x: float) -> float:
     return 0.5 * (1.0 + math.erf(x / _SQRT2))
 
 
+#: what a re-draw replaces and ``keep_after`` keeps: both ELMs, hidden and output
+_LEARNED = ("w_q", "b_q", "w_a", "b_a", "q_vec", "q_b", "q_p", "a_beta", "a_p")
+
+
 class Agent:
     """The closed-form learner's state for one run, and its per-step updates."""
 
@@ -232,11 +236,7 @@ class Agent:
         self.trial_t += 1
         self.t += 1
         if self.cfg.keep_after and self.trial_t == self.cfg.keep_after:
-            self.kept = tuple(np.copy(a) for a in self._learned())
-
-    def _learned(self) -> tuple:
-        return (self.w_q, self.b_q, self.w_a, self.b_a, self.q_vec, self.q_b, self.q_p,
-                self.a_beta, self.a_p)
+            self.kept = {n: np.copy(getattr(self, n)) for n in _LEARNED}
 
     def on_failure(self) -> None:
         c = self.cfg
@@ -248,8 +248,8 @@ class Agent:
             if self.kept is None:
                 self.set_weights(hidden)
             else:  # keep_after: the kept ELMs restored, once
-                (self.w_q, self.b_q, self.w_a, self.b_a, self.q_vec, self.q_b, self.q_p,
-                 self.a_beta, self.a_p) = self.kept
+                for n, v in self.kept.items():
+                    setattr(self, n, v)
                 self.kept = None
             self.lengths = np.zeros_like(self.lengths)
             self.redraws += 1

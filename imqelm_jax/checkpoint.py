@@ -102,10 +102,12 @@ def _stored(tree):
 def _rebuilt(template, restored):
     """``restored`` (what :func:`_stored` kept, as nested dicts) in the structure of
     ``template``: a field it lacks is None."""
+    if restored is None:
+        return None
     if isinstance(template, tuple) and hasattr(template, "_asdict"):
-        return type(template)(**{k: _rebuilt(v, restored.get(k)) if restored is not None
-                                 else None for k, v in template._asdict().items()})
-    if isinstance(template, dict) and isinstance(restored, dict):
+        return type(template)(**{k: _rebuilt(v, restored.get(k))
+                                 for k, v in template._asdict().items()})
+    if isinstance(template, dict):
         return {k: _rebuilt(v, restored.get(k)) for k, v in template.items()}
     return restored
 

@@ -405,12 +405,17 @@ def mean_level(u, sigma, cfg: IMQELMConfig):
     return jnp.sum(lv * (edges[1:] - edges[:-1]))
 
 
+def _value_force(q: elm.ELM, obs, abar, cfg: IMQELMConfig):
+    """(V, F) at state ``obs``, the behaviour policy's mean level there ``abar``."""
+    out = elm.predict(q, jnp.concatenate([_scale(obs, cfg), cfg.action_input_gain * abar[None]]),
+                      cfg.activation)
+    return out[0], cfg.f_scale * out[1]
+
+
 def evaluation(q: elm.ELM, actor: elm.ELM, sigma, obs, cfg: IMQELMConfig):
     """(V, F, abar) at state ``obs`` for the advantage form."""
     abar = mean_level(actor_output(actor, obs, cfg), sigma, cfg)
-    out = elm.predict(q, jnp.concatenate([_scale(obs, cfg), cfg.action_input_gain * abar[None]]),
-                      cfg.activation)
-    return out[0], cfg.f_scale * out[1], abar
+    return (*_value_force(q, obs, abar, cfg), abar)
 
 
 def _fall_value(cfg: IMQELMConfig):
@@ -486,9 +491,7 @@ def _learn(state: IMQELMState, obs, level, r_ex, next_obs, terminal, cfg: IMQELM
     # (the action ELM has not changed, so abar(s) is the one above: not computed again)
     h_a = elm.features(state.actor, _actor_scale(obs, cfg), cfg.activation)
     u_now = jnp.sum(h_a * state.actor.beta[:, 0])
-    f_s = cfg.f_scale * elm.predict(
-        q, jnp.concatenate([_scale(obs, cfg), cfg.action_input_gain * abar[None]]),
-        cfg.activation)[1]
+    _, f_s = _value_force(q, obs, abar, cfg)
     if cfg.actor_target == "gradient":
         a_star = u_now + cfg.actor_step * f_s
     else:
