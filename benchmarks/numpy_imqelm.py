@@ -166,6 +166,8 @@ class Agent:
             z = self._noise
         else:
             z = _NORMAL.inv_cdf(min(max(u, 1e-6), 1 - 1e-6))
+        if c.commit_after and self.trial_t >= c.commit_after:
+            z = 0.0
         out = float(self.actor_features(obs) @ self.a_beta) + self.sigma * z
         return int(np.argmin(np.abs(self.levels - out)))
 
@@ -222,7 +224,8 @@ class Agent:
     def observe(self, obs, action: int, r_ex: float, next_obs, terminal: bool) -> None:
         """``imqelm.observe``: the update, then (``mirror``) the mirrored transition's on
         the updated weights; dropped whole when anything came out non-finite."""
-        if self.cfg.learn:
+        committed = self.cfg.commit_after and self.trial_t >= self.cfg.commit_after
+        if self.cfg.learn and not committed:
             saved = (self.q_vec, self.q_p, self.q_b, self.a_beta, self.a_p)
             level = float(self.levels[action])
             with np.errstate(all="ignore"):  # a blow-up is dropped below

@@ -288,7 +288,10 @@ def evaluate_algo(t: Trained, cases, opts: dict, spec, progress: bool):
         empty = np.zeros((0, len(cases), opts["trials"]))
         return idx, rb.Outcome(empty.astype(np.int32), empty.astype(bool), empty.astype(bool))
     _, params = protocol.env_params(t.cfg)
-    fn = rb.make_evaluator(rb.policy(t.name, t.cfg.agent), spec)
+    act = rb.policy(t.name, t.cfg.agent)
+    # one compile for the algorithms whose greedy policies are one function (rb.shared)
+    fn = rb.shared(("evaluate", spec), act, jax.tree.map(lambda x: jnp.asarray(x)[0], t.agents),
+                   lambda pol: rb.make_evaluator(pol, spec))
     conds = rb.stack([c.condition for c in cases])
     keys = rb.trial_keys(opts["eval_seed"], opts["trials"])
     b = min(opts["batch"], idx.size)

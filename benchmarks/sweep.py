@@ -666,15 +666,25 @@ def frozen_eval(cfg, agents, success, frozen: dict | None):
     dt, steps, band = float(params.dt), frozen["steps"], cfg.protocol.settle_band
     act = rb.policy(cfg.algo, cfg.agent)
     host = jax.device_get(agents)
-    ctrl = jax.tree.map(lambda x: jnp.asarray(np.asarray(x)[idx]), host)
+    # the successful controllers, padded to all n runs with copies of the first (cut off
+    # below): every algorithm's batch has one shape, so that the algorithms whose greedy
+    # policies are one function share one compiled program (rb.shared)
+    rows = np.concatenate([idx, np.full(n - idx.size, idx[0])])
+    ctrl = jax.tree.map(lambda x: jnp.asarray(np.asarray(x)[rows]), host)
     s0 = rb.at_rest(frozen["theta0_rad"], params)
+    one = jax.tree.map(lambda x: x[0], ctrl)
 
-    def settle(c):
-        tr = rb.rollout(act, c, s0, params, steps)
-        return tr, rb.trace_settle_step(tr, band)
+    def settle_program(pol):
+        def settle(c, s0, params, band):
+            tr = rb.rollout(pol, c, s0, params, steps)
+            return tr, rb.trace_settle_step(tr, band)
 
-    traces, k = jax.device_get(jax.jit(jax.vmap(settle))(ctrl))
-    k = np.asarray(k)
+        return jax.jit(jax.vmap(settle, in_axes=(0, None, None, None)))
+
+    settle_fn = rb.shared(("settle", steps), act, one, settle_program)
+    traces, k = jax.device_get(settle_fn(ctrl, s0, params, jnp.asarray(band, jnp.float32)))
+    traces = jax.tree.map(lambda x: np.asarray(x)[:idx.size], traces)
+    k = np.asarray(k)[:idx.size]
     ok = k >= 0
     per_run["settle_time_s"][idx] = np.where(ok, k * dt, np.nan)
     per_run["settle_fell"][idx] = np.asarray(traces.fell)
@@ -697,9 +707,10 @@ def frozen_eval(cfg, agents, success, frozen: dict | None):
              "settle_trace_run": np.asarray(int(idx[j]))}
     if frozen["chatter_trials"]:
         spec = rb.Spec(steps=steps, push_interval=steps)
-        fn = rb.make_evaluator(act, spec)
+        fn = rb.shared(("evaluate", spec), act, one, lambda pol: rb.make_evaluator(pol, spec))
         keys = rb.trial_keys(frozen["chatter_seed"], frozen["chatter_trials"])
         out = jax.device_get(fn(ctrl, rb.stack([rb.Condition()]), keys, params))
+        out = jax.tree.map(lambda x: np.asarray(x)[:idx.size], out)
         bal = np.asarray(out.success)[:, 0, :]
         for name in ("rms_theta_dot", "rms_force_change"):
             v = np.where(bal, np.asarray(getattr(out, name))[:, 0, :], np.nan)

@@ -165,6 +165,13 @@ class IMQELMConfig:
     # fresh random draw (a draw that balanced that long is not thrown away for two short
     # trials after it; 0: every stall draws anew)
     keep_after: int = 0
+    # > 0: once a trial has lasted commit_after steps, the rest of that trial is the
+    # controller's own: no exploration noise and no update until it ends (0: explore and
+    # learn throughout). A controller that has balanced that long otherwise falls, now
+    # and then, to the noise it explores with and starts over; the noise cannot simply
+    # be switched off while learning goes on, because it alone identifies F
+    # (docs/learning.md measures both)
+    commit_after: int = 0
     # "recursive": one rank-one closed-form update of each ELM a step (above);
     # "window": no per-step update; at the end of every block of solve_every steps both
     # ELMs are solved in batch form over a replay window of the latest ``window``
@@ -243,6 +250,7 @@ def validate(cfg: IMQELMConfig, prefix: str = "agent.") -> IMQELMConfig:
     _check_int(p + "stuck_diff", cfg.stuck_diff, 0, 1_000_000)
     _check_int(p + "stuck_max_len", cfg.stuck_max_len, 1, 1_000_000_000)
     _check_int(p + "keep_after", cfg.keep_after, 0, 1_000_000_000)
+    _check_int(p + "commit_after", cfg.commit_after, 0, 1_000_000_000)
     _check_int(p + "solve_every", cfg.solve_every, 1, 1_000_000)
     _check_choice(p + "solver", cfg.solver, ("recursive", "window"))
     _check_int(p + "window", cfg.window, 1, 1_000_000)
@@ -372,12 +380,15 @@ def _nearest(u, cfg: IMQELMConfig):
 def act(state: IMQELMState, obs, u, cfg: IMQELMConfig):
     """The action ELM's force plus Gaussian noise (std ``actor_noise``, from the uniform
     ``u`` through the inverse normal CDF; held for ``noise_hold`` steps, then drawn from
-    the run's own key and step counter), rounded to the nearest level of A."""
+    the run's own key and step counter), rounded to the nearest level of A; no noise once
+    the trial has lasted ``commit_after`` steps."""
     if cfg.noise_hold > 1:
         z = jax.random.normal(jax.random.fold_in(state.key, state.t // cfg.noise_hold))
     else:
         z = jax.scipy.special.ndtri(jnp.clip(u, 1e-6, 1 - 1e-6))
     noise = state.sigma * z
+    if cfg.commit_after:
+        noise = jnp.where(state.trial_t < cfg.commit_after, noise, 0.0)
     idx = _nearest(actor_output(state.actor, obs, cfg) + noise, cfg)
     return idx, _levels(cfg)[idx]
 
@@ -524,7 +535,10 @@ def observe(state: IMQELMState, obs, action, r_ex, next_obs, terminal, active,
     finite = (jnp.all(jnp.isfinite(new.q_rls.beta)) & jnp.all(jnp.isfinite(new.q_rls.p))
               & jnp.all(jnp.isfinite(new.actor_rls.beta))
               & jnp.all(jnp.isfinite(new.actor_rls.p)))
-    new = jax.tree.map(lambda a, b: jnp.where(finite & cfg.learn, a, b), new, state)
+    learned = finite & cfg.learn
+    if cfg.commit_after:
+        learned = learned & (state.trial_t < cfg.commit_after)
+    new = jax.tree.map(lambda a, b: jnp.where(learned, a, b), new, state)
     new = new._replace(trial_t=state.trial_t + 1, t=state.t + 1)
     if cfg.keep_after:
         keep = new.trial_t == cfg.keep_after

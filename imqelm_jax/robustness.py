@@ -38,7 +38,7 @@ compared on common random numbers.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Hashable, Sequence
 from typing import Any, NamedTuple
 
 import chex
@@ -287,6 +287,31 @@ def make_evaluator(act: Callable, spec: Spec = DEFAULT_SPEC):
     params) -> Outcome`` (compiled once per batch shape)."""
     return jax.jit(lambda ctrl, conds, keys, params:
                    evaluate_batch(act, ctrl, conds, keys, params, spec))
+
+
+#: compiled programs of :func:`shared`, by what their policy computes
+_PROGRAMS: dict = {}
+
+
+def policy_signature(act: Callable, controller) -> tuple:
+    """What the policy ``act(controller, obs)`` computes, as a hashable key: its jaxpr on
+    one controller (unbatched) and one observation, the values of the constants it closes
+    over, and the controller's tree structure. Two policies with one signature are the
+    same function (``im-q-elm``, ``q-elm`` and ``random-search`` differ in how they learn,
+    not in their greedy policy), so one compiled program serves both."""
+    closed = jax.make_jaxpr(act)(controller, jnp.zeros((4,), _F32))
+    consts = tuple((a.dtype.str, a.shape, a.tobytes()) for a in map(np.asarray, closed.consts))
+    return str(closed.jaxpr), consts, jax.tree.structure(controller)
+
+
+def shared(kind: Hashable, act: Callable, controller, build: Callable[[Callable], Any]):
+    """``build(act)`` (a jitted program over controllers of ``act``), built once per
+    ``kind`` and :func:`policy_signature` in this process: the algorithms of a sweep whose
+    controllers compute the same policy share its compile (seconds each on the CPU)."""
+    key = (kind, policy_signature(act, controller))
+    if key not in _PROGRAMS:
+        _PROGRAMS[key] = build(act)
+    return _PROGRAMS[key]
 
 
 # ------------------------------------------------------------------ settle time (Fig. 5)

@@ -47,6 +47,8 @@ CONFIGS = {
     "actor-on-obs-scale": {"actor_obs_scale": ()},
     # caps every trace exceeds (forgetting suspended) and none reaches
     "trace-caps": {"critic_trace_cap": 1e-9, "actor_trace_cap": 1e9},
+    # trials of about 10 steps here: most steps after the 4th of a trial are not learned
+    "commit-after": {"commit_after": 4},
 }
 
 
@@ -96,6 +98,20 @@ def test_act_matches_imqelm_act(actor_obs_scale):
     assert len(set(ours)) >= 3
     greedy = jax.vmap(lambda o: I.act_greedy(st, o, cfg))(jnp.asarray(obs, jnp.float32))
     assert np.mean(np.array([ag.act_greedy(o) for o in obs]) == np.asarray(greedy)) >= 0.99
+
+
+def test_commit_after_acts_without_noise_as_imqelm_does():
+    cfg = I.IMQELMConfig(commit_after=3)
+    st = I.init(jax.random.PRNGKey(1), cfg)
+    ag = N.Agent(cfg, _hidden(st))
+    obs = np.asarray([0.01, -0.1, 0.0, 0.05])
+    for t, u in ((0, 0.999), (2, 0.001), (3, 0.999), (50, 0.001)):
+        ag.trial_t = t
+        ours = ag.act(obs, u)
+        theirs, _ = I.act(st._replace(trial_t=jnp.asarray(t)), jnp.asarray(obs, jnp.float32),
+                          jnp.asarray(u, jnp.float32), cfg)
+        assert ours == int(theirs)
+        assert (ag.levels[ours] == ag.act_greedy(obs)) == (t >= 3)
 
 
 def test_mean_level_matches():

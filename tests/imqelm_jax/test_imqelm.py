@@ -164,6 +164,32 @@ def test_keep_after_keeps_a_long_trials_elms_and_a_stall_restores_them_once():
     assert not np.array_equal(plain.q.w, at_three.q.w)
 
 
+def test_commit_after_ends_exploration_and_learning_for_the_rest_of_a_trial():
+    """commit_after = n: from a trial's n-th step on, the force is the greedy one whatever
+    the noise's uniform, and observe changes no weight (it still counts the steps); before
+    it, both as without the option; the next trial explores and learns again."""
+    cfg, off = _cfg(commit_after=3), _cfg()
+    st = imqelm.init(jax.random.PRNGKey(0), cfg)
+    s = jnp.asarray([0.01, -0.1, 0.0, 0.05], jnp.float32)
+    greedy = imqelm.act_greedy(st, s, cfg)
+    args = (jnp.asarray(1), jnp.asarray(-1.0), s * 1.1, jnp.asarray(False), jnp.asarray(True))
+    for t in (0, 2, 3, 40):
+        at = st._replace(trial_t=jnp.asarray(t, jnp.int32))
+        noisy = [imqelm.act(at, s, jnp.asarray(u), cfg)[1] for u in (0.001, 0.999)]
+        assert all(bool(x == greedy) for x in noisy) == (t >= 3)
+        if t < 3:
+            assert [float(x) for x in noisy] == [
+                float(imqelm.act(at, s, jnp.asarray(u), off)[1]) for u in (0.001, 0.999)]
+        new, _, _ = imqelm.observe(at, s, *args, cfg)
+        assert int(new.trial_t) == t + 1
+        same = np.array_equal(new.actor.beta, at.actor.beta) and np.array_equal(
+            new.q_rls.p, at.q_rls.p)
+        assert same == (t >= 3)
+    fallen = imqelm.end_trial(st._replace(trial_t=jnp.asarray(40, jnp.int32)), jnp.asarray(True),
+                              cfg)
+    assert int(fallen.trial_t) == 0
+
+
 def test_x_cost_is_taken_from_r_where_the_state_reached_is_off_x_band():
     """x_cost: R's external part is r - x_cost where |x'| >= x_band (the same for the
     mirrored transition, whose x' is -x'); 0 leaves the paper's r and the same learner."""

@@ -301,3 +301,34 @@ def test_on_the_built_robot_the_controller_sees_the_sensors():
     assert not np.array_equal(np.asarray(first), np.asarray(twip.observe(s0)))
     other = rb.rollout(lqr.act, gain, s0, real, 300, key=jax.random.key(5))
     assert not np.array_equal(np.asarray(tr.theta), np.asarray(other.theta))  # other noise
+
+
+def test_policies_that_compute_the_same_function_share_one_compiled_program():
+    """rb.shared: im-q-elm, q-elm and random-search differ in learning, not in their greedy
+    policy, so their frozen evaluations share one build; another action set does not."""
+    from dataclasses import replace
+
+    from imqelm_jax import config as C
+    from imqelm_jax import imqelm
+
+    paper = C.preset("paper")
+    cfgs = {a: C.for_algo(paper, a).agent for a in ("im-q-elm", "q-elm", "random-search")}
+    assert cfgs["im-q-elm"] != cfgs["q-elm"] != cfgs["random-search"]
+    state = imqelm.init(jax.random.PRNGKey(0), cfgs["im-q-elm"])
+    sigs = {a: rb.policy_signature(rb.policy(a, c), state) for a, c in cfgs.items()}
+    assert len(set(sigs.values())) == 1
+    bang = replace(cfgs["q-elm"], force_levels=(-1.0, 1.0))
+    assert rb.policy_signature(rb.policy("q-elm", bang), state) != sigs["q-elm"]
+    # the same function with another constant (the actor's input scale) is another program
+    wide = replace(cfgs["q-elm"], actor_obs_scale=(0.2, 1.0, 1.0, 1.0))
+    assert rb.policy_signature(rb.policy("q-elm", wide), state) != sigs["q-elm"]
+    built = []
+    kind = ("test", object())  # a kind no other test builds
+
+    def build(pol):
+        built.append(pol)
+        return len(built)
+
+    got = [rb.shared(kind, rb.policy(a, c), state, build) for a, c in cfgs.items()]
+    assert got == [1, 1, 1] and len(built) == 1
+    assert rb.shared(kind, rb.policy("q-elm", bang), state, build) == 2
