@@ -666,10 +666,13 @@ def frozen_eval(cfg, agents, success, frozen: dict | None):
     dt, steps, band = float(params.dt), frozen["steps"], cfg.protocol.settle_band
     act = rb.policy(cfg.algo, cfg.agent)
     host = jax.device_get(agents)
-    # the successful controllers, padded to all n runs with copies of the first (cut off
-    # below): every algorithm's batch has one shape, so that the algorithms whose greedy
-    # policies are one function share one compiled program (rb.shared)
-    rows = np.concatenate([idx, np.full(n - idx.size, idx[0])])
+    # the successful controllers, padded with copies of the first (cut off below) to all
+    # n runs rounded up to protocol.PAD_MULTIPLE: every algorithm's batch has one shape, so
+    # that the algorithms whose greedy policies are one function share one compiled
+    # program (rb.shared), and a controller's rollout does not depend on how many others
+    # succeeded (XLA:CPU rounds a partial vector of rows differently)
+    size = -(-n // protocol.PAD_MULTIPLE) * protocol.PAD_MULTIPLE
+    rows = np.concatenate([idx, np.full(size - idx.size, idx[0])])
     ctrl = jax.tree.map(lambda x: jnp.asarray(np.asarray(x)[rows]), host)
     s0 = rb.at_rest(frozen["theta0_rad"], params)
     one = jax.tree.map(lambda x: x[0], ctrl)

@@ -359,12 +359,16 @@ def _realistic() -> Config:
     these sensors (a bang-bang LQR sign: 0 of 256 trials); and the ELMs of a trial that
     reached 1000 steps kept, so that a stall restores them once before a fresh draw
     (``keep_after``: on this robot the runs that failed lost such draws to two short
-    trials; 256 seeds: 98.4 % against 94.1 %, docs/realistic.md)."""
+    trials; 256 seeds: 98.4 % against 94.1 %, docs/realistic.md); and, once a trial has
+    lasted 1000 steps, neither exploration noise nor update until it ends
+    (``commit_after``: 256 seeds: 100 % after a median of 19.5 falls against 98.4 % after
+    28.5, frozen nominal 94.1 % against 90.9 %; docs/realistic.md)."""
     from imqelm_jax import imqelm
 
     levels = tuple(round(0.025 * i, 3) for i in range(-10, 11))
     return Config(algo="im-q-elm", env="nxtway",
-                  agent=imqelm.IMQELMConfig(force_levels=levels, keep_after=1000),
+                  agent=imqelm.IMQELMConfig(force_levels=levels, keep_after=1000,
+                                            commit_after=1000),
                   protocol=_TESTED)
 
 

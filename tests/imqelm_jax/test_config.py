@@ -92,13 +92,16 @@ def test_realistic_preset_is_the_paper_learner_on_the_built_robot():
     assert (real.algo, real.env) == ("im-q-elm", "nxtway")
     levels = real.agent.force_levels
     assert len(levels) == 21 and max(levels) == 0.25 and min(levels) == -0.25
-    # ... and a long trial's ELMs kept for the next stall
+    # ... a long trial's ELMs kept for the next stall, and a long trial's rest neither
+    # explored nor learned
     assert real.agent.keep_after == 1000 and paper.agent.keep_after == 0
-    assert replace(real.agent, force_levels=paper.agent.force_levels, keep_after=0) == paper.agent
+    assert real.agent.commit_after == 1000 and paper.agent.commit_after == 0
+    assert replace(real.agent, force_levels=paper.agent.force_levels, keep_after=0,
+                   commit_after=0) == paper.agent
     # its ablation and its control keep the robot, the action set and the re-draw rule
     for algo in ("q-elm", "random-search"):
         cfg = C.for_algo(real, algo)
         assert cfg.env == "nxtway" and cfg.agent.force_levels == levels
-        assert cfg.agent.keep_after == 1000
+        assert cfg.agent.keep_after == 1000 and cfg.agent.commit_after == 1000
     # domain randomisation scales the robot, so it is allowed on both robots
     C.validate(replace(real, protocol=replace(real.protocol, randomise_params=0.1)))
