@@ -368,13 +368,20 @@ def fractions(doc: dict) -> dict:
 # ------------------------------------------------------------------ table and figure
 
 
+def _ci(row: dict):
+    """The interval the table and the figure show: the two-way bootstrap's (the Wilson
+    interval in a robustness.json written before it had one)."""
+    return row.get("ci95_two_way_bootstrap") or row["ci95_wilson"]
+
+
 def format_table(doc: dict) -> str:
     algos = list(doc["algorithms"])
     learners = {a: r for a, r in doc["algorithms"].items() if not r.get("reference")}
     ref = [f"{a}: the hand-designed reference, {r['n_trials']} trials per condition"
            for a, r in doc["algorithms"].items() if r.get("reference")]
     head = (f"Robustness on {doc['env']}: fraction of trials that balance {doc['spec']['steps']}"
-            f" steps, 95 % Wilson CI; {doc['trials']} trials per controller and condition; "
+            f" steps, 95 % CI (bootstrap over controllers and trials: every controller runs "
+            f"the same trials); {doc['trials']} trials per controller and condition; "
             "controllers = successful training runs: "
             + ", ".join(f"{a} {r['n_evaluated']} of {r['n_runs']}" for a, r in learners.items())
             + "".join(f"; {x}" for x in ref))
@@ -387,7 +394,7 @@ def format_table(doc: dict) -> str:
             if not r["n_trials"]:
                 cells.append("-")
                 continue
-            lo, hi = r["ci95_wilson"]
+            lo, hi = _ci(r)
             cell = f"{100 * r['fraction']:.1f} % [{100 * lo:.0f}, {100 * hi:.0f}]"
             if r["n_nonfinite"]:
                 cell += f" NaN {r['n_nonfinite']}"
@@ -435,7 +442,7 @@ def _condition_list(doc: dict) -> list[dict]:
 
 def make_figure(doc: dict, out: Path) -> list[str]:
     """Fraction balancing against perturbation size: one panel per sweep, one line per
-    algorithm with its Wilson 95 % band, the nominal point at size 0 of every panel."""
+    algorithm with its 95 % band (:func:`_ci`), the nominal point at size 0 of every panel."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -463,8 +470,8 @@ def make_figure(doc: dict, out: Path) -> list[str]:
                 if not r["n_evaluated"]:
                     continue
                 y = np.array([r["rows"][k]["fraction"] for k in ks])[order]
-                lo = np.array([r["rows"][k]["ci95_wilson"][0] for k in ks])[order]
-                hi = np.array([r["rows"][k]["ci95_wilson"][1] for k in ks])[order]
+                lo = np.array([_ci(r["rows"][k])[0] for k in ks])[order]
+                hi = np.array([_ci(r["rows"][k])[1] for k in ks])[order]
                 c = "k" if r.get("reference") else _color(a, j)
                 what = (f"reference, {r['n_trials']} trials" if r.get("reference") else
                         f"{r['n_evaluated']} controllers")
@@ -489,7 +496,8 @@ def make_figure(doc: dict, out: Path) -> list[str]:
         seeds = ", ".join(f"{r['n_evaluated']} of {r['n_runs']} seeds of {a}"
                           for a, r in doc["algorithms"].items() if not r.get("reference"))
         fig.suptitle(f"Robustness of the trained controllers on {doc['env']}: fraction of "
-                     f"trials lasting {doc['spec']['steps']} steps (bands: 95 % Wilson)\n"
+                     f"trials lasting {doc['spec']['steps']} steps (bands: 95 % bootstrap over "
+                     "controllers and trials)\n"
                      f"controllers = successful training runs: {seeds}; {doc['trials']} "
                      "trials per controller and condition", fontsize=9)
         fig.tight_layout()

@@ -387,7 +387,9 @@ def summarize(out: Outcome) -> list[dict]:
     """Per condition (axis 1 of an Outcome shaped (controllers, conditions, trials)), host
     side: the fraction of all trials that balance with its 95 % Wilson interval (trials
     treated as independent), a cluster-bootstrap interval over controllers (the trials of
-    one controller are correlated, so this one is the more honest when trials > 1), the
+    one controller are correlated), a two-way bootstrap interval over controllers and
+    trials (every controller runs the same trials, so their starts are a sample too: the
+    most honest of the three, and the one the table prints), the
     fraction of controllers that balanced every trial, the count of trials that ended
     on a NaN, and the median chatter (:func:`chatter`) over the balanced trials."""
     success = np.asarray(out.success, bool)
@@ -407,6 +409,9 @@ def summarize(out: Outcome) -> list[dict]:
             "fraction": hits / n if n else math.nan,
             "ci95_wilson": list(stats.wilson_interval(hits, n)),
             "ci95_cluster_bootstrap": list(boot),
+            # the trials' initial states, noise and pushes are shared by every controller:
+            # resampled too, they are what a table of few trials per controller hides
+            "ci95_two_way_bootstrap": list(stats.two_way_bootstrap_interval(s)),
             "controllers_all_balanced": float(np.mean(s.all(axis=1))) if s.size else math.nan,
             "n_nonfinite": int(nonfinite[:, k, :].sum()),
             "steps_median": float(np.median(steps[:, k, :])) if n else math.nan,

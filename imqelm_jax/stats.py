@@ -39,6 +39,27 @@ def bootstrap_interval(
     return (float(lo), float(hi))
 
 
+def two_way_bootstrap_interval(outcomes: np.ndarray, n_boot: int = 2000, seed: int = 0,
+                               level: float = 0.95) -> tuple[float, float]:
+    """Percentile interval of the mean of a ``(units, trials)`` matrix whose trials are
+    shared by every unit (the robustness test: every controller runs from the same
+    initial states, noise and pushes), resampling units and trials independently (the
+    pigeonhole bootstrap, Owen 2007). The trials are a sample too: with 2 of them and one
+    hard start that every controller fails, the fraction is about half whatever the
+    controllers, and only this interval says how little 2 starts tell. NaN if empty."""
+    s = np.asarray(outcomes, dtype=float)
+    if s.ndim != 2 or s.size == 0:
+        return (math.nan, math.nan)
+    u, t = s.shape
+    rng = np.random.default_rng(seed)
+    # a resample's mean is w_u . S . w_t / (u t), with w the draws' counts
+    w_u = np.stack([np.bincount(r, minlength=u) for r in rng.integers(0, u, (n_boot, u))])
+    w_t = np.stack([np.bincount(c, minlength=t) for c in rng.integers(0, t, (n_boot, t))])
+    means = np.einsum("bu,ut,bt->b", w_u, s, w_t) / (u * t)
+    lo, hi = np.quantile(means, [(1 - level) / 2, (1 + level) / 2])
+    return (float(lo), float(hi))
+
+
 def _finite(values) -> np.ndarray:
     v = np.asarray(values, dtype=float)
     return v[np.isfinite(v)]

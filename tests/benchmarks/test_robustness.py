@@ -54,7 +54,11 @@ def test_end_to_end_train_then_evaluate_then_reevaluate_from_the_folder(tmp_path
     assert ref["rows"][0]["rms_theta_dot_median"] > 0
     assert ref["design"]["q_diag"] == [100.0, 1.0, 10.0, 1.0] and ref["design"]["r"] == 1.0
     table = (out / "robustness.txt").read_text()
-    assert "nominal" in table and "push 0.5 N s" in table and "Wilson" in table
+    assert "nominal" in table and "push 0.5 N s" in table
+    assert "bootstrap over controllers and trials" in table
+    for row in r["rows"]:  # the interval the table prints holds the fraction
+        lo, hi = row["ci95_two_way_bootstrap"]
+        assert lo <= row["fraction"] <= hi
     assert "lqr" in table and "rms theta_dot" in table and "rms force change" in table
     assert "elm-ac-grad" in capsys.readouterr().out
     assert (out / "figures" / "robustness.png").is_file()

@@ -35,3 +35,24 @@ def test_median_ci_ignores_nan_and_gives_no_number_for_an_empty_set():
     assert m == 2.5 and lo <= m <= hi and hi <= 10.0
     m, ci = stats.median_ci(np.array([np.nan, np.inf]))
     assert np.isnan(m) and all(np.isnan(ci))
+
+
+def test_two_way_bootstrap_sees_the_shared_trials():
+    """Every controller runs the same trials: with one start every controller fails and one
+    every controller passes, the fraction is 1/2 and the interval spans both (the Wilson
+    interval over the 512 trials, as if independent, is a few points wide); with outcomes
+    independent across trials the two-way interval is about as wide as Wilson's."""
+    shared = np.zeros((256, 2), bool)
+    shared[:, 1] = True
+    lo, hi = stats.two_way_bootstrap_interval(shared)
+    assert lo == 0.0 and hi == 1.0
+    wlo, whi = stats.wilson_interval(256, 512)
+    assert whi - wlo < 0.1
+    rng = np.random.default_rng(0)
+    iid = rng.random((256, 8)) < 0.9
+    lo, hi = stats.two_way_bootstrap_interval(iid)
+    wlo, whi = stats.wilson_interval(int(iid.sum()), iid.size)
+    assert lo <= iid.mean() <= hi
+    assert 0.5 < (hi - lo) / (whi - wlo) < 2.0
+    assert stats.two_way_bootstrap_interval(iid) == (lo, hi)  # a function of its seed
+    assert all(np.isnan(stats.two_way_bootstrap_interval(np.zeros((0, 2)))))
