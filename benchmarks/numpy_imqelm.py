@@ -166,7 +166,7 @@ class Agent:
             z = self._noise
         else:
             z = _NORMAL.inv_cdf(min(max(u, 1e-6), 1 - 1e-6))
-        if c.commit_after and self.trial_t >= c.commit_after:
+        if self.committed:
             z = 0.0
         out = float(self.actor_features(obs) @ self.a_beta) + self.sigma * z
         return int(np.argmin(np.abs(self.levels - out)))
@@ -224,8 +224,7 @@ class Agent:
     def observe(self, obs, action: int, r_ex: float, next_obs, terminal: bool) -> None:
         """``imqelm.observe``: the update, then (``mirror``) the mirrored transition's on
         the updated weights; dropped whole when anything came out non-finite."""
-        committed = self.cfg.commit_after and self.trial_t >= self.cfg.commit_after
-        if self.cfg.learn and not committed:
+        if self.cfg.learn and not self.committed:
             saved = (self.q_vec, self.q_p, self.q_b, self.a_beta, self.a_p)
             level = float(self.levels[action])
             with np.errstate(all="ignore"):  # a blow-up is dropped below
@@ -256,6 +255,11 @@ class Agent:
                 self.kept = None
             self.lengths = np.zeros_like(self.lengths)
             self.redraws += 1
+
+    @property
+    def committed(self) -> bool:
+        """``imqelm._committed``: the trial has lasted ``commit_after`` steps (> 0)."""
+        return bool(self.cfg.commit_after) and self.trial_t >= self.cfg.commit_after
 
     @property
     def q_beta(self) -> np.ndarray:

@@ -377,6 +377,12 @@ def _nearest(u, cfg: IMQELMConfig):
     return jnp.argmin(jnp.abs(_levels(cfg) - u)).astype(jnp.int32)
 
 
+def _committed(state: IMQELMState, cfg: IMQELMConfig):
+    """``commit_after``: the trial has lasted that many steps, so that its rest is neither
+    explored (:func:`act`) nor learned (:func:`observe`)."""
+    return state.trial_t >= cfg.commit_after
+
+
 def act(state: IMQELMState, obs, u, cfg: IMQELMConfig):
     """The action ELM's force plus Gaussian noise (std ``actor_noise``, from the uniform
     ``u`` through the inverse normal CDF; held for ``noise_hold`` steps, then drawn from
@@ -388,7 +394,7 @@ def act(state: IMQELMState, obs, u, cfg: IMQELMConfig):
         z = jax.scipy.special.ndtri(jnp.clip(u, 1e-6, 1 - 1e-6))
     noise = state.sigma * z
     if cfg.commit_after:
-        noise = jnp.where(state.trial_t < cfg.commit_after, noise, 0.0)
+        noise = jnp.where(_committed(state, cfg), 0.0, noise)
     idx = _nearest(actor_output(state.actor, obs, cfg) + noise, cfg)
     return idx, _levels(cfg)[idx]
 
@@ -537,7 +543,7 @@ def observe(state: IMQELMState, obs, action, r_ex, next_obs, terminal, active,
               & jnp.all(jnp.isfinite(new.actor_rls.p)))
     learned = finite & cfg.learn
     if cfg.commit_after:
-        learned = learned & (state.trial_t < cfg.commit_after)
+        learned = learned & ~_committed(state, cfg)
     new = jax.tree.map(lambda a, b: jnp.where(learned, a, b), new, state)
     new = new._replace(trial_t=state.trial_t + 1, t=state.t + 1)
     if cfg.keep_after:

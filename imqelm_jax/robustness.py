@@ -299,7 +299,7 @@ def policy_signature(act: Callable, controller) -> tuple:
     over, and the controller's tree structure. Two policies with one signature are the
     same function (``im-q-elm``, ``q-elm`` and ``random-search`` differ in how they learn,
     not in their greedy policy), so one compiled program serves both."""
-    closed = jax.make_jaxpr(act)(controller, jnp.zeros((4,), _F32))
+    closed = jax.make_jaxpr(act)(controller, jnp.zeros((twip.obs_size,), _F32))
     consts = tuple((a.dtype.str, a.shape, a.tobytes()) for a in map(np.asarray, closed.consts))
     return str(closed.jaxpr), consts, jax.tree.structure(controller)
 
