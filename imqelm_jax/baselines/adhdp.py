@@ -220,14 +220,16 @@ def _frozen(value_and_grad):
     return f
 
 
-def _descend(value_and_grad, params, lr, tol, max_extra):
+def _descend(value_and_grad, params, lr, tol, max_extra, go=True):
     """Gradient steps while the loss exceeds ``tol``, at most ``max_extra + 1`` of them (the
-    released code's ``while (E > T & cyc <= N)``). Returns the params and the step count.
+    released code's ``while (E > T & cyc <= N)``), none where ``go`` is false (a masked run:
+    finished, or in a frozen test trial; vmapped, the loop then runs only as long as the
+    slowest learning run needs). Returns the params and the step count.
     (A masked, unrolled scan instead of the while loop was measured slower on CPU.)"""
 
     def cond(carry):
         _, loss, _, k = carry
-        return (loss > tol) & (k <= max_extra)
+        return go & (loss > tol) & (k <= max_extra)
 
     def body(carry):
         params, _, grads, k = carry
@@ -283,7 +285,8 @@ def observe(state: ADHDPState, obs, action, r_ex, next_obs, terminal, active,
     e0 = e_c(state.critic)
     if cfg.freeze_hidden:
         c_grad = _frozen(c_grad)
-    critic, c_cycles = _descend(c_grad, state.critic, lr, cfg.critic_tol, cfg.n_critic)
+    critic, c_cycles = _descend(c_grad, state.critic, lr, cfg.critic_tol, cfg.n_critic,
+                                active)
     critic = Net(_limit(critic.w1, cfg.critic_weight_clip),
                  _limit(critic.w2, cfg.critic_weight_clip))
 
@@ -292,7 +295,8 @@ def observe(state: ADHDPState, obs, action, r_ex, next_obs, terminal, active,
         lambda a: 0.5 * critic_value(critic, x, action_value(a, x)) ** 2)
     if cfg.freeze_hidden:
         a_grad = _frozen(a_grad)
-    actor, a_cycles = _descend(a_grad, state.actor, lr, cfg.action_tol, cfg.n_action)
+    actor, a_cycles = _descend(a_grad, state.actor, lr, cfg.action_tol, cfg.n_action,
+                               active)
     j_new = critic_value(critic, x, action_value(actor, x))
 
     finite = (jnp.all(jnp.isfinite(critic.w1)) & jnp.all(jnp.isfinite(critic.w2))

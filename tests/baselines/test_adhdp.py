@@ -144,6 +144,35 @@ def test_inactive_run_unchanged():
                  adhdp.solve(st, jax.random.PRNGKey(1), T, cfg), st)
 
 
+def test_inactive_run_makes_no_gradient_cycles():
+    """A masked run (finished, or in a frozen test trial) leaves the critic and action
+    loops at once, so in a batch the loops run only as long as the slowest *learning* run;
+    a learning run's update is the same whether it is batched with masked runs or not."""
+    cfg = ADHDPConfig()
+    st = _state(cfg)
+    o0 = jnp.asarray([0.1, 0.5, 0.3, -0.2], jnp.float32)
+    o1 = jnp.asarray([0.12, 0.6, 0.3, -0.2], jnp.float32)
+    one = jax.jit(lambda s, a, b, m: adhdp.observe(s, a, jnp.int32(0), jnp.float32(0), b, F,
+                                                   m, cfg))
+    _, _, rec = one(st, o0, o1, F)
+    assert int(rec.critic_cycles) == 0 and int(rec.action_cycles) == 0
+    _, _, rec1 = one(st, o0, o1, T)
+    assert int(rec1.critic_cycles) > 0 or int(rec1.action_cycles) > 0
+    # a batch of 8 (a full vector, see protocol.PAD_MULTIPLE), all learning or every
+    # other run masked: the learning runs' updates are the same bits
+    batch = jax.tree.map(lambda x: jnp.stack([x] * 8), st)
+    o = lambda v: jnp.stack([v * (1 + 0.1 * i) for i in range(8)])  # noqa: E731
+    many = jax.jit(jax.vmap(one))
+    every = jnp.ones(8, bool)
+    mixed = jnp.arange(8) % 2 == 0
+    ref, _, _ = many(batch, o(o0), o(o1), every)
+    new, _, recs = many(batch, o(o0), o(o1), mixed)
+    pick = lambda t, rows: jax.tree.map(lambda x: x[rows], t)  # noqa: E731
+    jax.tree.map(np.testing.assert_array_equal, pick(new, mixed), pick(ref, mixed))
+    jax.tree.map(np.testing.assert_array_equal, pick(new, ~mixed), pick(batch, ~mixed))
+    assert (np.asarray(recs.action_cycles)[~np.asarray(mixed)] == 0).all()
+
+
 def test_registered_and_validated():
     alg = algorithms.get("adhdp")
     assert alg.module is adhdp and alg.config_cls is ADHDPConfig
