@@ -527,13 +527,18 @@ def run_algo(cfg, n_runs: int, seed: int, progress: bool = True, ckpt_dir: Path 
     from imqelm_jax import config as C
 
     env, params = protocol.env_params(cfg)
-    runner = protocol.make_runner(cfg, params, devices=devices)
+    # an IM learner and its plain ablation share one compiled program (xi traced), so the
+    # second of the pair compiles nothing; outside a grid only
+    shared = None if grid else protocol.shared_program(cfg)
+    runner, shared_with = _runner(cfg if shared is None else shared[0], params, devices)
     base = jax.random.PRNGKey(seed)
     hyper = None
     n_points = 1
     if grid:
         n_points = len(next(iter(grid.values())))
         hyper = {k: np.repeat(np.asarray(v, np.float32), n_runs) for k, v in grid.items()}
+    elif shared is not None:
+        hyper = {k: np.full(n_runs, v, np.float32) for k, v in shared[1].items()}
     idx = jnp.tile(jnp.arange(n_runs), n_points)
     keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(idx)
     n_runs = n_runs * n_points  # from here on: the whole batch
@@ -545,8 +550,12 @@ def run_algo(cfg, n_runs: int, seed: int, progress: bool = True, ckpt_dir: Path 
     meta = {"config": C.to_dict(cfg), "seed": seed, "n_runs": n_runs,
             **({"grid": {k: [float(x) for x in v] for k, v in grid.items()}} if grid else {})}
     start = 0
+    # the shared program's traced xi is the config's, not part of what a checkpoint keeps
+    # (its states are those of the algorithm's own program)
+    stored = (lambda st: st._replace(hyper={})) if shared is not None else (lambda st: st)
     if resume and ckpt_dir is not None and checkpoint.latest(ckpt_dir) is not None:
-        state, start, old = checkpoint.restore(ckpt_dir, state)
+        restored, start, old = checkpoint.restore(ckpt_dir, stored(state))
+        state = restored._replace(hyper=state.hyper)
         if not same_config(old.get("config"), cfg) or \
                 old.get("seed") != seed or old.get("n_runs") != n_runs or \
                 old.get("grid") != meta.get("grid"):
@@ -569,7 +578,7 @@ def run_algo(cfg, n_runs: int, seed: int, progress: bool = True, ckpt_dir: Path 
     def on_chunk(st, i):
         stopping = stop_requested is not None and stop_requested()
         if ckpt_dir is not None and (ckpt_every and i % ckpt_every == 0 or stopping):
-            checkpoint.save(ckpt_dir, st, i, meta)
+            checkpoint.save(ckpt_dir, stored(st), i, meta)
         if stopping or (stop_after is not None and i >= stop_after):
             raise _Stop
         if bar is not None:
@@ -593,7 +602,7 @@ def run_algo(cfg, n_runs: int, seed: int, progress: bool = True, ckpt_dir: Path 
     # resumed from the finished state (its runs file or results.json was not written):
     # that step exists already, and orbax refuses to save a step twice
     if ckpt_dir is not None and start < checkpoint.FINISHED:
-        checkpoint.save(ckpt_dir, state, checkpoint.FINISHED, meta)  # the finished state
+        checkpoint.save(ckpt_dir, stored(state), checkpoint.FINISHED, meta)  # the finished state
     run_s = time.perf_counter() - t1
     if bar is not None:
         bar.close()
@@ -614,10 +623,31 @@ def run_algo(cfg, n_runs: int, seed: int, progress: bool = True, ckpt_dir: Path 
             "test_falls": int(per_run["test_falls"].sum()),
             "runs_with_test_fall": int((per_run["test_falls"] > 0).sum())}),
         "n_devices": runner.n_devices,
+        # the algorithm whose compiled program this one ran (compile_s then ~0), else None
+        "program_shared_with": shared_with,
         # 0: not resumed; else the chunk the run went on from (10**9: it had finished)
         "resumed_from_chunk": start,
     })
     return summary, per_run, state
+
+
+#: the latest runner :func:`run_algo` built: (program key, algorithm, runner); one entry,
+#: so that an IM learner and its plain ablation run in turn share it and nothing older
+#: stays compiled
+_LAST_RUNNER: list = []
+
+
+def _runner(cfg, params, devices):
+    """``(runner, shared_with)``: the latest runner again where ``cfg`` is its program (the
+    algorithm that built it), else a new one (None)."""
+    from imqelm_jax import protocol
+
+    key = (protocol.program_key(cfg), repr(devices))
+    if _LAST_RUNNER and _LAST_RUNNER[0] == key:
+        return _LAST_RUNNER[2], _LAST_RUNNER[1]
+    runner = protocol.make_runner(cfg, params, devices=devices)
+    _LAST_RUNNER[:] = [key, cfg.algo, runner]
+    return runner, None
 
 
 #: channels of the median controller's settle rollout kept in runs_<algo>.npz (Fig. 5)
@@ -776,7 +806,8 @@ TABLE_NOTE = (
     "successful runs (a fall or a NaN is not settled). The paper's ~3 s is its balance time.\n"
     "rms thd [rad/s], rms dF [N]: chatter, RMS of theta_dot and of the force change per step "
     "in frozen nominal rollouts from the protocol's initial states (median over successful "
-    "runs). compile s / run s: the learner's compile and run time.")
+    "runs). compile s / run s: the learner's compile and run time (a plain ablation run "
+    "right after its IM twin runs the twin's compiled program, xi traced: compile s ~0).")
 
 
 def _settle_cell(r: dict) -> str:

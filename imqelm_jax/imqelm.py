@@ -57,6 +57,10 @@ from imqelm_jax.config import (
 )
 
 OBS_SIZE = 4
+#: the plain form (``intrinsic`` false: ``effective_xi`` 0) computes what the IM form
+#: computes at xi = 0, bit for bit, so the two can run as one program with xi traced
+#: (``protocol.shared_program``; tests/imqelm_jax/test_protocol.py)
+PLAIN_IS_XI_ZERO = True
 
 
 @dataclass(frozen=True)

@@ -88,6 +88,37 @@ def traceable_fields(agent_cfg) -> tuple[str, ...]:
     return tuple(f for f in TRACEABLE if f in agent_cfg.__dataclass_fields__)
 
 
+def shared_program(cfg: Config):
+    """An IM learner and its plain ablation as one program: ``(program config, hyper)``,
+    the program config the algorithm's with IM on and xi left to a traced value, and
+    ``hyper`` = ``{"xi": xi}`` (0 for the plain form), to pass to the runner's ``init``; or
+    None where the algorithm does not declare ``PLAIN_IS_XI_ZERO`` (its plain form computes
+    what its IM form computes at xi = 0, bit for bit). Runs of ``im-q-elm`` and ``q-elm``
+    (or of the gradient pair) then share one compile, and each run's result is the one
+    its own program gives."""
+    lib = algorithms.get(cfg.algo).module
+    a = cfg.agent
+    if not getattr(lib, "PLAIN_IS_XI_ZERO", False) or "xi" not in traceable_fields(a) \
+            or not hasattr(a, "intrinsic"):
+        return None
+    xi = float(a.xi) if a.intrinsic else 0.0
+    prog = dataclasses.replace(cfg, agent=dataclasses.replace(a, intrinsic=True, xi=0.0))
+    return prog, {"xi": xi}
+
+
+def program_key(cfg: Config) -> str:
+    """What a compiled runner of ``cfg`` depends on: the config without the algorithm's
+    name (``im-q-elm`` and ``q-elm`` name one module) and with the module's name."""
+    import json
+
+    from imqelm_jax import config as C
+
+    d = C.to_dict(cfg)
+    d.pop("algo", None)
+    return json.dumps([algorithms.get(cfg.algo).module.__name__, d], sort_keys=True,
+                      default=str)
+
+
 def _run_cfg(cfg: Config, hyper: dict) -> Config:
     """``cfg`` with this run's traced grid values in place of the agent's constants."""
     if not hyper:

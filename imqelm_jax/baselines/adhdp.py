@@ -50,6 +50,10 @@ from imqelm_jax.agent import StepInfo
 from imqelm_jax.config import ConfigError, _check_bool, _check_int, _check_number, _check_tuple
 
 OBS_SIZE = 4
+#: the plain form (``intrinsic`` false) computes what the IM form computes at xi = 0, bit
+#: for bit, so the two can run as one program with xi traced
+#: (``protocol.shared_program``; tests/imqelm_jax/test_protocol.py)
+PLAIN_IS_XI_ZERO = True
 
 
 @dataclass(frozen=True)
@@ -273,6 +277,8 @@ def observe(state: ADHDPState, obs, action, r_ex, next_obs, terminal, active,
     if cfg.intrinsic:  # eq. 6 with eq. 1 on the evaluation of the state reached
         h = motivation.orientation(critic_value(state.critic, x, u), cfg.lam)
         r = motivation.reward(h, r, cfg.xi, cfg.eta)
+        # shown as the plain form shows it where xi is 0 (:data:`PLAIN_IS_XI_ZERO`)
+        h = jnp.where(cfg.xi == 0, 0.0, h)
     else:
         h = jnp.zeros((), f32)
         r = cfg.eta * r

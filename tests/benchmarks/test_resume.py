@@ -33,6 +33,36 @@ def test_interrupted_sweep_resumes_to_identical_results(tmp_path, monkeypatch):
             np.testing.assert_array_equal(np.asarray(a[algo][k]), np.asarray(b[algo][k]))
 
 
+def test_a_pair_sharing_one_program_resumes_and_checkpoints_its_own_states(tmp_path,
+                                                                            monkeypatch):
+    """im-q-elm and q-elm run as one compiled program (protocol.shared_program): the second
+    compiles nothing, the checkpoints hold the algorithm's own state (no traced xi), and an
+    interrupted pair resumes to the same results."""
+    args = ["--seeds", "8", "--algos", "im-q-elm,q-elm", "--set", "protocol.max_failures=30",
+            "--set", "protocol.success_steps=300", "--set", "protocol.chunk_steps=256",
+            "--set", "protocol.trace_steps=64", "--quiet", "--no-figures",
+            "--no-frozen-eval", "--checkpoint-every", "1"]
+    whole = tmp_path / "whole"
+    assert sweep.main(args + ["--out", str(whole)]) == 0
+    doc = json.loads((whole / "results.json").read_text())["algorithms"]
+    assert doc["im-q-elm"]["program_shared_with"] is None
+    assert doc["q-elm"]["program_shared_with"] == "im-q-elm"
+    assert doc["q-elm"]["compile_s"] < doc["im-q-elm"]["compile_s"]
+    meta = (whole / "checkpoints" / "q-elm" / str(checkpoint.FINISHED) / "state" / "_METADATA")
+    # the hyper field as a run without a grid has it (an empty dict), no xi under it
+    stored = json.loads(meta.read_text())["tree_metadata"]
+    assert "('hyper',)" in stored and not any(k.startswith("('hyper', ") for k in stored)
+    part = tmp_path / "part"
+    monkeypatch.setattr(sweep, "_STOP_AFTER", 2)
+    assert sweep.main(args + ["--out", str(part)]) == 3
+    monkeypatch.setattr(sweep, "_STOP_AFTER", None)
+    assert sweep.main(args + ["--resume", str(part)]) == 0
+    a, b = _per_run(whole), _per_run(part)
+    for algo in ("im-q-elm", "q-elm"):
+        for k in ("success", "failures", "steps", "trial_lengths"):
+            np.testing.assert_array_equal(np.asarray(a[algo][k]), np.asarray(b[algo][k]))
+
+
 def test_resume_refuses_another_config(tmp_path, monkeypatch):
     monkeypatch.setattr(sweep, "_STOP_AFTER", 1)
     assert sweep.main(SMALL + ["--out", str(tmp_path)]) == 3

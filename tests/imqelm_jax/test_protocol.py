@@ -282,3 +282,29 @@ def test_training_perturbations_are_for_the_robots_only():
     cfg = replace(C.Config(env="cartpole"), protocol=C.ProtocolConfig(train_push=0.01))
     with pytest.raises(C.ConfigError, match="train_push"):
         C.validate(cfg)
+
+
+@pytest.mark.parametrize("im,plain", [("im-q-elm", "q-elm"), ("im-elm-ac-grad", "elm-ac-grad")])
+def test_plain_ablation_in_its_im_twins_program_gives_the_same_runs(im, plain):
+    """protocol.shared_program: the plain form run as the IM form's program with xi traced
+    at 0 (and the IM form with its own xi traced) gives every run's result, traces and
+    weights bit for bit, so the sweep compiles one program for the pair."""
+    base = _paper_small(1)
+    idx = np.arange(8)
+    for algo in (im, plain):
+        cfg = C.for_algo(base, algo)
+        prog, hyper = P.shared_program(cfg)
+        assert prog.agent.intrinsic and hyper["xi"] == (cfg.agent.xi if algo == im else 0.0)
+        assert P.program_key(prog) == P.program_key(P.shared_program(C.for_algo(base, im))[0])
+        _, own = _run(cfg, idx)
+        runner = P.make_runner(prog)
+        keys = _keys(idx)
+        st = P.run_batch(runner, keys, state=runner.init(
+            keys, {k: np.full(len(idx), v, np.float32) for k, v in hyper.items()}))
+        assert np.asarray(own.success).any() and np.asarray(own.failures).any()
+        _assert_same_runs(own._replace(hyper={}), idx, st._replace(hyper={}), idx)
+
+
+def test_algorithms_without_the_declaration_share_no_program():
+    assert P.shared_program(C.for_algo(C.preset("paper"), "im-q-discrete")) is None
+    assert P.shared_program(C.for_algo(C.preset("paper"), "ase-ace")) is None
