@@ -240,11 +240,13 @@ def train(args, out: Path, log, progress: bool) -> dict[str, Trained]:
     trained = {}
     from imqelm_jax.checkpoint import CheckpointError
 
+    programs: dict = {}  # an IM learner and its plain ablation share one compile
     for name, cfg in cfgs.items():
         log(f"{name}: training {n_runs} runs (checkpoints in {out / 'checkpoints' / name})")
         try:
             summary, _, state = sweep.run_algo(cfg, n_runs, seed, progress=progress,
-                                               ckpt_dir=out / "checkpoints" / name)
+                                               ckpt_dir=out / "checkpoints" / name,
+                                               programs=programs)
         except CheckpointError as e:
             raise UsageError(f"--out: {e}; use another --out") from None
         doc["algorithms"][name] = summary

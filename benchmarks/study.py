@@ -182,9 +182,11 @@ def run_variant(name: str, n_seeds: int, seed: int, env: str, progress: bool, ex
     out = {"description": VARIANTS[name][0], "overrides": overrides, "algorithms": {}}
     per = {}
     pair = pair_of(name)
+    programs: dict = {}  # the pair shares one compiled program (protocol.shared_program)
     for algo, label in zip(pair, ("im", "plain"), strict=True):
         cfg = C.validate(C.for_algo(base, algo))
-        summary, per_run, _ = run_algo(cfg, n_seeds, seed, progress=progress)
+        summary, per_run, _ = run_algo(cfg, n_seeds, seed, progress=progress,
+                                       programs=programs)
         tl = per_run["trial_lengths"].astype(float)
         tl[tl < 0] = np.nan
         summary["mean_trial_length"] = float(np.nanmean(tl))

@@ -505,8 +505,12 @@ def check_summary(args, cfgs: dict, n_runs: int, every: int, devices, out: Path)
 
 def run_algo(cfg, n_runs: int, seed: int, progress: bool = True, ckpt_dir: Path | None = None,
              ckpt_every: int = 0, stop_after: int | None = None, resume: bool = True, devices=None,
-             grid: dict | None = None, stop_requested=None):
+             grid: dict | None = None, stop_requested=None, programs: dict | None = None):
     """One algorithm over ``n_runs`` seeds. Returns (summary dict, per-run dict, state).
+
+    ``programs`` (a dict the caller keeps across calls, e.g. one per sweep): where the
+    previous call built the runner of this algorithm's program (an IM learner and then its
+    plain ablation, ``protocol.shared_program``), that compiled runner is used again.
 
     ``grid`` ({traceable agent field: P values}, e.g. ``{"xi": [0, 0.1], "lam": [1, 1]}``)
     runs P grid points x ``n_runs`` seeds as one batch and one compile: run ``j`` is seed
@@ -528,9 +532,10 @@ def run_algo(cfg, n_runs: int, seed: int, progress: bool = True, ckpt_dir: Path 
 
     env, params = protocol.env_params(cfg)
     # an IM learner and its plain ablation share one compiled program (xi traced), so the
-    # second of the pair compiles nothing; outside a grid only
+    # second of the pair compiles nothing (with ``programs``); outside a grid only
     shared = None if grid else protocol.shared_program(cfg)
-    runner, shared_with = _runner(cfg if shared is None else shared[0], params, devices)
+    runner, shared_with = _runner(cfg if shared is None else shared[0], params, devices,
+                                  programs)
     base = jax.random.PRNGKey(seed)
     hyper = None
     n_points = 1
@@ -631,22 +636,20 @@ def run_algo(cfg, n_runs: int, seed: int, progress: bool = True, ckpt_dir: Path 
     return summary, per_run, state
 
 
-#: the latest runner :func:`run_algo` built: (program key, algorithm, runner); one entry,
-#: so that an IM learner and its plain ablation run in turn share it and nothing older
-#: stays compiled
-_LAST_RUNNER: list = []
-
-
-def _runner(cfg, params, devices):
-    """``(runner, shared_with)``: the latest runner again where ``cfg`` is its program (the
-    algorithm that built it), else a new one (None)."""
+def _runner(cfg, params, devices, programs: dict | None):
+    """``(runner, shared_with)``: the runner ``programs`` holds for ``cfg``'s program (and
+    the algorithm that built it), else a new one (None), which replaces what ``programs``
+    held (one entry: an IM learner and its plain ablation run in turn share it, and
+    nothing older stays compiled). ``programs`` None: always a new runner."""
     from imqelm_jax import protocol
 
     key = (protocol.program_key(cfg), repr(devices))
-    if _LAST_RUNNER and _LAST_RUNNER[0] == key:
-        return _LAST_RUNNER[2], _LAST_RUNNER[1]
+    if programs is not None and key in programs:
+        return programs[key]
     runner = protocol.make_runner(cfg, params, devices=devices)
-    _LAST_RUNNER[:] = [key, cfg.algo, runner]
+    if programs is not None:
+        programs.clear()
+        programs[key] = (runner, cfg.algo)
     return runner, None
 
 
@@ -999,6 +1002,7 @@ def _sweep(args, n_runs, cfgs, every, devices, out, previous, previous_cfgs, sto
             shutil.rmtree(out / "checkpoints" / n)
 
     stop.deferred = True  # a signal in the loop ends the chunk, then checkpoints
+    programs: dict = {}  # this sweep's latest compiled runner (run_algo)
     for name, cfg in cfgs.items():
         if stop():
             raise Interrupted(stop.signum, f" before {name} started")
@@ -1017,7 +1021,8 @@ def _sweep(args, n_runs, cfgs, every, devices, out, previous, previous_cfgs, sto
         try:
             res = run_algo(cfg, n_runs, int(args.seed), progress=not args.quiet,
                            ckpt_dir=out / "checkpoints" / name, ckpt_every=every,
-                           stop_after=_STOP_AFTER, devices=devices, stop_requested=stop)
+                           stop_after=_STOP_AFTER, devices=devices, stop_requested=stop,
+                           programs=programs)
         except CheckpointError as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
