@@ -96,11 +96,10 @@ def shared_program(cfg: Config):
     what its IM form computes at xi = 0, bit for bit). Runs of ``im-q-elm`` and ``q-elm``
     (or of the gradient pair) then share one compile, and each run's result is the one
     its own program gives."""
-    lib = algorithms.get(cfg.algo).module
-    a = cfg.agent
-    if not getattr(lib, "PLAIN_IS_XI_ZERO", False) or "xi" not in traceable_fields(a) \
-            or not hasattr(a, "intrinsic"):
+    # the declaration is the module's promise: its config has xi (traceable) and intrinsic
+    if not getattr(algorithms.get(cfg.algo).module, "PLAIN_IS_XI_ZERO", False):
         return None
+    a = cfg.agent
     xi = float(a.xi) if a.intrinsic else 0.0
     prog = dataclasses.replace(cfg, agent=dataclasses.replace(a, intrinsic=True, xi=0.0))
     return prog, {"xi": xi}
