@@ -82,6 +82,12 @@ class ADHDPConfig:
     # ELM-style ablation: keep both hidden layers at their random initial values and train
     # only the output weights (tests whether the fixed random hidden layer limits learning)
     freeze_hidden: bool = False
+    # with freeze_hidden, how the cycles are computed: "reduced", on the coordinates the
+    # fixed hidden layers leave (the critic's cycles in closed form, the action net's as a
+    # scalar recursion: _critic_cycles_frozen, _action_cycles_frozen); "autodiff", by
+    # jax.grad through both nets, every cycle (the same steps in exact arithmetic; about
+    # 10x slower, because a vmapped loop runs to the slowest run's cycle count)
+    frozen_cycles: str = "reduced"
     # the reward r(t): "failure" (Si & Wang: -1 on a fall, else 0) or "band" (the paper's
     # §4.1 r_ex: 0 inside |theta| < 0.025 rad, else -1; -1 on a fall)
     reward: str = "failure"
@@ -95,6 +101,9 @@ class ADHDPConfig:
 def validate(cfg: ADHDPConfig, prefix: str = "agent.") -> ADHDPConfig:
     p = prefix
     _check_int(p + "n_hidden", cfg.n_hidden, 1, 1024)
+    if cfg.frozen_cycles not in ("reduced", "autodiff"):
+        raise ConfigError(f"{p}frozen_cycles must be one of reduced, autodiff; "
+                          f"got {cfg.frozen_cycles!r}")
     if cfg.reward not in ("failure", "band"):
         raise ConfigError(f"{p}reward must be one of failure, band; got {cfg.reward!r}")
     _check_number(p + "xi", cfg.xi, -10.0, 10.0)
@@ -247,6 +256,70 @@ def _descend(value_and_grad, params, lr, tol, max_extra, go=True):
     return params, k
 
 
+def _critic_cycles_frozen(critic: Net, x, u, target, lr, cfg: ADHDPConfig, go):
+    """:func:`_descend` on ``e_c^2 / 2``, ``e_c = gamma J(x, u) - target``, with the hidden
+    layer fixed, in closed form. ``J = f . w2`` is linear in ``w2`` at the fixed features
+    ``f``, so a step ``w2 -= lr gamma e_k f`` gives ``e_(k+1) = rho e_k`` with
+    ``rho = 1 - lr gamma^2 |f|^2``: the cycles stop at the first ``k`` with
+    ``|e0| |rho|^k <= sqrt(2 critic_tol)`` (or after ``n_critic + 1``), and ``w2`` has moved by
+    ``-lr gamma f e0 (1 - rho^k) / (1 - rho)``. Returns the critic and ``k``."""
+    f = bipolar(jnp.concatenate([x, u[None]]) @ critic.w1)
+    e0 = cfg.gamma * (f @ critic.w2) - target
+    c = lr * cfg.gamma ** 2 * (f @ f)  # 1 - rho
+    rho = 1.0 - c
+    bound = math.sqrt(2.0 * cfg.critic_tol)
+    cap = float(cfg.n_critic + 1)
+    abs_e, abs_rho = jnp.abs(e0), jnp.abs(rho)
+    # log(bound / |e0|) / log|rho| (both < 0 where it converges; rho = 0: one step)
+    steps = jnp.log(bound / abs_e) / jnp.log(abs_rho)
+    steps = jnp.where(abs_rho < 1.0, steps, jnp.inf)
+    k = jnp.clip(jnp.ceil(jnp.minimum(steps, cap)), 1.0, cap)
+    k = jnp.where(go & (abs_e > bound), k, 0.0)
+    # sum_(i<k) rho^i, through expm1 / log1p where rho >= 0 (no cancellation at small c)
+    pow_k = jnp.where((rho < 0) & (jnp.mod(k, 2.0) == 1.0), -1.0, 1.0) * abs_rho ** k
+    geo = jnp.where(rho >= 0, -jnp.expm1(k * jnp.log1p(-jnp.minimum(c, 1.0))), 1.0 - pow_k)
+    geo = jnp.where((k > 0) & (c > 0), geo / jnp.where(c > 0, c, 1.0), k)
+    w2 = critic.w2 - (lr * cfg.gamma * e0 * geo) * f
+    return critic._replace(w2=w2), k.astype(jnp.int32)
+
+
+def _action_cycles_frozen(actor: Net, critic: Net, x, lr, cfg: ADHDPConfig, go):
+    """:func:`_descend` on ``J(x, u)^2 / 2`` through the critic, with the action net's
+    hidden layer fixed, as a scalar recursion. ``u = s(z)``, ``z = g . w2`` at the fixed
+    features ``g``, and every gradient in ``w2`` is a multiple of ``g``: a step moves
+    ``z`` by ``-lr |g|^2 s_k``, ``s_k = J J'(u) u'(z)`` at ``z_k``, and ``w2`` by
+    ``-lr s_k g``. The loop carries scalars only (the critic's hidden pre-activations
+    at ``x`` are computed once). Returns the action net and the step count."""
+    g = bipolar(x @ actor.w1)
+    gg = g @ g
+    a = x @ critic.w1[:-1]
+    cu = critic.w1[-1]
+    z0 = g @ actor.w2
+
+    def parts(z):
+        u = bipolar(z)
+        hc = bipolar(a + cu * u)
+        # sums, not dots: vmapped, XLA:CPU fuses them with the tanh (a dot is a kernel)
+        j = jnp.sum(hc * critic.w2)
+        dj = jnp.sum(0.5 * (1.0 - hc * hc) * cu * critic.w2)
+        return 0.5 * j * j, j * dj * 0.5 * (1.0 - u * u)
+
+    def cond(carry):
+        _, loss, _, k = carry
+        return go & (loss > cfg.action_tol) & (k <= cfg.n_action)
+
+    def body(carry):
+        total, _, s, k = carry
+        total = total + s
+        loss, s = parts(z0 - lr * gg * total)
+        return total, loss, s, k + 1
+
+    loss, s = parts(z0)
+    carry = (jnp.zeros((), jnp.float32), loss, s, jnp.zeros((), jnp.int32))
+    total, _, _, k = jax.lax.while_loop(cond, body, carry)
+    return actor._replace(w2=actor.w2 - (lr * total) * g), k
+
+
 def _limit(w, bound):
     if bound <= 0:
         return w
@@ -287,22 +360,29 @@ def observe(state: ADHDPState, obs, action, r_ex, next_obs, terminal, active,
     def e_c(critic):
         return cfg.gamma * critic_value(critic, x, u) - target
 
-    c_grad = jax.value_and_grad(lambda c: 0.5 * e_c(c) ** 2)  # noqa: E731
     e0 = e_c(state.critic)
-    if cfg.freeze_hidden:
-        c_grad = _frozen(c_grad)
-    critic, c_cycles = _descend(c_grad, state.critic, lr, cfg.critic_tol, cfg.n_critic,
-                                active)
+    reduced = cfg.freeze_hidden and cfg.frozen_cycles == "reduced"
+    if reduced:
+        critic, c_cycles = _critic_cycles_frozen(state.critic, x, u, target, lr, cfg, active)
+    else:
+        c_grad = jax.value_and_grad(lambda c: 0.5 * e_c(c) ** 2)  # noqa: E731
+        if cfg.freeze_hidden:
+            c_grad = _frozen(c_grad)
+        critic, c_cycles = _descend(c_grad, state.critic, lr, cfg.critic_tol, cfg.n_critic,
+                                    active)
     critic = Net(_limit(critic.w1, cfg.critic_weight_clip),
                  _limit(critic.w2, cfg.critic_weight_clip))
 
     # action cycles at x(t): e_a = J(x, u(x)) - U_c with U_c = 0, through the critic
-    a_grad = jax.value_and_grad(
-        lambda a: 0.5 * critic_value(critic, x, action_value(a, x)) ** 2)
-    if cfg.freeze_hidden:
-        a_grad = _frozen(a_grad)
-    actor, a_cycles = _descend(a_grad, state.actor, lr, cfg.action_tol, cfg.n_action,
-                               active)
+    if reduced:
+        actor, a_cycles = _action_cycles_frozen(state.actor, critic, x, lr, cfg, active)
+    else:
+        a_grad = jax.value_and_grad(
+            lambda a: 0.5 * critic_value(critic, x, action_value(a, x)) ** 2)
+        if cfg.freeze_hidden:
+            a_grad = _frozen(a_grad)
+        actor, a_cycles = _descend(a_grad, state.actor, lr, cfg.action_tol, cfg.n_action,
+                                   active)
     j_new = critic_value(critic, x, action_value(actor, x))
 
     finite = (jnp.all(jnp.isfinite(critic.w1)) & jnp.all(jnp.isfinite(critic.w2))

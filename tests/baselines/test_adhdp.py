@@ -144,11 +144,13 @@ def test_inactive_run_unchanged():
                  adhdp.solve(st, jax.random.PRNGKey(1), T, cfg), st)
 
 
-def test_inactive_run_makes_no_gradient_cycles():
+@pytest.mark.parametrize("frozen", [False, True])
+def test_inactive_run_makes_no_gradient_cycles(frozen):
     """A masked run (finished, or in a frozen test trial) leaves the critic and action
     loops at once, so in a batch the loops run only as long as the slowest *learning* run;
-    a learning run's update is the same whether it is batched with masked runs or not."""
-    cfg = ADHDPConfig()
+    a learning run's update is the same whether it is batched with masked runs or not
+    (Si & Wang's nets, and the frozen-hidden reading's reduced cycles)."""
+    cfg = _frozen_pair()[0] if frozen else ADHDPConfig()
     st = _state(cfg)
     o0 = jnp.asarray([0.1, 0.5, 0.3, -0.2], jnp.float32)
     o1 = jnp.asarray([0.12, 0.6, 0.3, -0.2], jnp.float32)
@@ -173,12 +175,73 @@ def test_inactive_run_makes_no_gradient_cycles():
     assert (np.asarray(recs.action_cycles)[~np.asarray(mixed)] == 0).all()
 
 
+def _frozen_pair(**over):
+    """The grad-ac preset's frozen-hidden config, reduced and by autodiff."""
+    from imqelm_jax import config as C
+
+    cfg = dataclasses.replace(C.for_algo(C.preset("paper"), "im-elm-ac-grad").agent, **over)
+    assert cfg.freeze_hidden and cfg.frozen_cycles == "reduced"
+    return cfg, dataclasses.replace(cfg, frozen_cycles="autodiff")
+
+
+def _random_steps(cfg, n=2048, seed=3):
+    """``n`` single observes from random nets, states, J(t-1) and trial steps (the
+    learning rate's whole schedule)."""
+
+    def one(key):
+        k1, k2, k3, k4, k5 = jax.random.split(key, 5)
+        st = adhdp.init(k1, cfg)
+        obs = jax.random.normal(k2, (4,)) * jnp.asarray([0.1, 0.5, 0.2, 0.3])
+        nxt = obs + jax.random.normal(k3, (4,)) * 0.02
+        st = st._replace(trial_t=jax.random.randint(k4, (), 0, 40), new_trial=F,
+                         j_prev=jax.random.normal(k5, ()))
+        return adhdp.observe(st, obs, jnp.int32(0), jnp.float32(0), nxt, F, T, cfg)
+
+    new, _, rec = jax.jit(jax.vmap(one))(jax.random.split(jax.random.PRNGKey(seed), n))
+    return jax.tree.map(np.asarray, (new, rec))
+
+
+@pytest.mark.parametrize("over", [{}, dict(critic_tol=0.0, action_tol=0.0),
+                                  dict(critic_weight_clip=0.0, n_critic=5, n_action=7),
+                                  dict(lr_initial=0.0, lr_final=0.0)])
+def test_reduced_cycles_are_the_autodiff_cycles(over):
+    """With the hidden layers fixed, the closed-form critic cycles and the scalar action
+    recursion make the same steps as jax.grad through both nets: the same cycle counts,
+    the same output weights to float32 rounding, the hidden layers untouched."""
+    reduced, autodiff = _frozen_pair(**over)
+    (new_r, rec_r), (new_a, rec_a) = _random_steps(reduced), _random_steps(autodiff)
+    same = ((rec_r.critic_cycles == rec_a.critic_cycles)
+            & (rec_r.action_cycles == rec_a.action_cycles))
+    # a count can differ by one where an error lands on its tolerance within rounding
+    assert same.mean() >= 0.99, same.mean()
+    assert 0 < rec_a.critic_cycles.mean() and 0 < rec_a.action_cycles.mean()
+    for part in ("critic", "actor"):
+        r, a = getattr(new_r, part), getattr(new_a, part)
+        np.testing.assert_array_equal(r.w1, a.w1)
+        np.testing.assert_allclose(r.w2[same], a.w2[same], rtol=1e-4, atol=2e-5)
+    np.testing.assert_allclose(new_r.j_prev[same], new_a.j_prev[same], rtol=1e-4, atol=2e-5)
+
+
+def test_reduced_cycles_reach_their_caps_and_stop_when_masked():
+    """A tolerance of 0 runs every cycle (n + 1 updates); a masked run makes none."""
+    reduced, _ = _frozen_pair(critic_tol=0.0, action_tol=0.0)
+    _, rec = _random_steps(reduced, n=64)
+    assert (rec.critic_cycles == reduced.n_critic + 1).all()
+    assert (rec.action_cycles == reduced.n_action + 1).all()
+    st = _state(reduced)
+    o0 = jnp.asarray([0.1, 0.5, 0.3, -0.2], jnp.float32)
+    new, _, rec = adhdp.observe(st, o0, jnp.int32(0), jnp.float32(0), o0 * 1.1, F, F, reduced)
+    assert int(rec.critic_cycles) == 0 and int(rec.action_cycles) == 0
+    jax.tree.map(np.testing.assert_array_equal, new, st)
+
+
 def test_registered_and_validated():
     alg = algorithms.get("adhdp")
     assert alg.module is adhdp and alg.config_cls is ADHDPConfig
     for bad, name in [(dict(gamma=1.5), "agent.gamma"), (dict(n_hidden=0), "agent.n_hidden"),
                       (dict(obs_scale=(1.0, 1.0, 0.0, 1.0)), r"agent.obs_scale\[2\]"),
-                      (dict(explore=2.0), "agent.explore")]:
+                      (dict(explore=2.0), "agent.explore"),
+                      (dict(frozen_cycles="exact"), "agent.frozen_cycles")]:
         with pytest.raises(ConfigError, match=name):
             validate(Config(env="cartpole", algo="adhdp", agent=ADHDPConfig(**bad)))
 
