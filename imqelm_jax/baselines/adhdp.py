@@ -315,7 +315,8 @@ def _action_cycles_frozen(actor: Net, critic: Net, x, lr, cfg: ADHDPConfig, go):
         return total, loss, s, k + 1
 
     loss, s = parts(z0)
-    carry = (jnp.zeros((), jnp.float32), loss, s, jnp.zeros((), jnp.int32))
+    # zeros_like: sharded (shard_map), the sum varies over the devices as z0 does
+    carry = (jnp.zeros_like(z0), loss, s, jnp.zeros((), jnp.int32))
     total, _, _, k = jax.lax.while_loop(cond, body, carry)
     return actor._replace(w2=actor.w2 - (lr * total) * g), k
 

@@ -117,3 +117,35 @@ def test_sweep_rejects_a_bad_device_count(value, capsys):
 
     assert sweep.main(["--devices", value, "--seeds", "2", "--quiet", "--no-figures"]) == 2
     assert "--devices must be an integer" in capsys.readouterr().err
+
+
+LOWER_SCRIPT = textwrap.dedent("""
+    import sys
+    import jax, jax.numpy as jnp
+    from imqelm_jax import config as C, protocol as P
+
+    assert jax.device_count() == 2, jax.devices()
+    base = C.preset("paper")
+    keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(0), i))(jnp.arange(16))
+    for algo in sys.argv[1].split(","):
+        runner = P.make_runner(C.for_algo(base, algo), devices=2)
+        state = runner.init(keys)
+        runner.chunk.lower(runner._spec(state, runner.padded_size(16)),
+                           jnp.asarray(0, jnp.int32))
+        print("LOWERED", algo)
+""")
+
+
+def test_every_learner_traces_sharded_over_2_devices():
+    """Each learner of ``--algos all`` (Brax PPO aside: it is not a protocol learner) traces
+    as the sweep runs it on a 2-core machine, sharded over 2 host devices (shard_map wants
+    every loop carry that varies over the devices to start varying)."""
+    algos = list(C.algo_names())  # --algos all, less brax-ppo
+    env = dict(os.environ, JAX_NUM_CPU_DEVICES="2", JAX_PLATFORMS="cpu",
+               XLA_FLAGS=(os.environ.get("XLA_FLAGS", "")
+                          + " --xla_force_host_platform_device_count=2").strip())
+    proc = subprocess.run([sys.executable, "-c", LOWER_SCRIPT, ",".join(algos)], cwd=ROOT,
+                          env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    assert [x.split()[1] for x in proc.stdout.splitlines()
+            if x.startswith("LOWERED")] == algos
