@@ -550,7 +550,8 @@ def run_algo(cfg, n_runs: int, seed: int, progress: bool = True, ckpt_dir: Path 
 
     t0 = time.perf_counter()
     state = runner.init(keys, hyper)
-    runner.compile_for(state)  # the full-size chunk; compacted sizes compile on demand
+    runner.compile_for(state)  # the full-size chunk
+    protocol.precompile_compactions(runner, state)  # the smaller ones, in the background
     compile_s = time.perf_counter() - t0
     meta = {"config": C.to_dict(cfg), "seed": seed, "n_runs": n_runs,
             **({"grid": {k: [float(x) for x in v] for k, v in grid.items()}} if grid else {})}

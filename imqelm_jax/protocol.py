@@ -717,6 +717,31 @@ def _pad(state: RunState, size: int) -> RunState:
     return jax.tree.map(lambda a, b: jnp.concatenate([a, b]), state, rows)
 
 
+#: the smallest working batch :func:`run_batch` compacts to
+MIN_BATCH = 16
+
+
+def compaction_sizes(runner: Runner, n: int, min_batch: int = MIN_BATCH) -> list[int]:
+    """The working batch sizes :func:`run_batch`'s compaction steps through from ``n``
+    runs (each a quarter of the one before, padded as the runner pads)."""
+    sizes, size = [], runner.padded_size(n)
+    while size >= 4 * min_batch:
+        size = runner.padded_size(max(min_batch, size // 4))
+        sizes.append(size)
+    return sizes
+
+
+def precompile_compactions(runner: Runner, state: RunState,
+                           min_batch: int = MIN_BATCH) -> None:
+    """Starts compiling, in the background, the chunk of every size :func:`run_batch` can
+    compact ``state``'s batch to (:meth:`Runner.precompile`): called before the
+    full-size compile, they compile beside it on a second core and are ready before the
+    batch shrinks, where the compile started at half the batch made a sweep wait for it
+    (7-8 s a size). The same executables: no result changes."""
+    for size in compaction_sizes(runner, int(state.done.shape[0]), min_batch):
+        runner.precompile(state, size)
+
+
 def run_batch(
     runner: Runner,
     keys: chex.PRNGKey,
@@ -724,7 +749,7 @@ def run_batch(
     start_chunk: int = 0,
     on_chunk=None,
     compact: bool = True,
-    min_batch: int = 16,
+    min_batch: int = MIN_BATCH,
 ) -> RunState:
     """Advances all runs until every one is done. ``on_chunk(state, next_chunk)`` is called
     after each chunk with the whole batch (progress bars, checkpoints); resuming passes its
@@ -734,6 +759,8 @@ def run_batch(
     active, the active runs move to a batch a quarter the size (padded with finished runs,
     which are masked), so a long tail of slow runs does not pay for the finished ones.
     A run's result does not depend on the batch it is in, so this changes no result.
+    The chunk of a compacted size compiles in the background once half the working batch
+    is done (unless :func:`precompile_compactions` started it earlier).
 
     The batch is padded to a multiple of ``runner.pad_multiple`` runs per device with
     runs that are done from the start (with a sharded runner, :func:`make_runner` over

@@ -106,8 +106,23 @@ def test_compaction_of_finished_runs_changes_no_result(small_cfg):
     packed = P.summarize_runs(packed, small_cfg, 0.01)
     assert set(seen) == {30}  # the callback always sees the whole batch, real runs only
     assert len(runner.compiled) > 1  # the working batch did shrink
+    # to the sizes precompile_compactions compiles ahead
+    assert sorted(runner.compiled) == sorted([32, *P.compaction_sizes(runner, 30, 8)])
     for k in ("failures", "steps", "trial_lengths", "success", "balance_time_s"):
         np.testing.assert_array_equal(plain[k], packed[k])
+
+
+def test_compaction_sizes_are_the_quarters_down_to_min_batch(small_cfg):
+    runner = P.make_runner(small_cfg)
+    assert P.compaction_sizes(runner, 256) == [64, 16]
+    assert P.compaction_sizes(runner, 1024) == [256, 64, 16]
+    assert P.compaction_sizes(runner, 63) == [16]  # padded to 64 = 4 x min_batch
+    assert P.compaction_sizes(runner, 56) == []
+    assert P.compaction_sizes(runner, 30, 8) == [8]
+    st = runner.init(_keys(list(range(8))))
+    P.precompile_compactions(runner, P._pad(st, 64))
+    assert sorted(runner.pending) == [16]
+    assert runner.compile_for(P._pad(st, 16)) is not None and sorted(runner.compiled) == [16]
 
 
 def test_precompiled_size_is_the_one_compile_for_returns(small_cfg):
