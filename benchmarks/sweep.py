@@ -762,6 +762,34 @@ def frozen_eval(cfg, agents, success, frozen: dict | None):
     return summary, per_run, extra
 
 
+def warm_frozen_eval(cfg, n_runs: int, frozen: dict | None, seen: set, pool):
+    """Starts, on ``pool``, :func:`frozen_eval` of ``n_runs`` untrained controllers of
+    ``cfg``'s learner (all zeros, all "successful"; nothing it computes is kept), so that
+    its programs compile while the learner trains and the evaluation after training finds
+    them compiled (the same programs, :func:`imqelm_jax.robustness.shared`: no result
+    changes). None where there is nothing to evaluate or ``seen`` (the policy signatures
+    already warmed in this sweep) has the policy: its programs are compiled already."""
+    import jax
+    import jax.numpy as jnp
+
+    from envs.base import ROBOTS
+    from imqelm_jax import protocol
+    from imqelm_jax import robustness as rb
+
+    if frozen is None or cfg.env not in ROBOTS:
+        return None
+    keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(0), i))(
+        jnp.arange(n_runs))
+    shapes = jax.eval_shape(jax.vmap(lambda k: protocol.init_run(k, cfg).agent), keys)
+    agents = jax.tree.map(lambda x: np.zeros(x.shape, x.dtype), shapes)
+    sig = rb.policy_signature(rb.policy(cfg.algo, cfg.agent),
+                              jax.tree.map(lambda x: jnp.asarray(x[0]), agents))
+    if sig in seen:
+        return None
+    seen.add(sig)
+    return pool.submit(frozen_eval, cfg, agents, np.ones(n_runs, bool), frozen)
+
+
 def format_table(results: dict, n_runs: int, env: str) -> str:
     cols = ["algorithm", "attempt", "success", "95% CI", "fails med", "fails mean [95% CI]",
             "train settle s", "settle s [95% CI]", "settled", "rms thd", "rms dF",
@@ -1004,6 +1032,10 @@ def _sweep(args, n_runs, cfgs, every, devices, out, previous, previous_cfgs, sto
 
     stop.deferred = True  # a signal in the loop ends the chunk, then checkpoints
     programs: dict = {}  # this sweep's latest compiled runner (run_algo)
+    from concurrent.futures import ThreadPoolExecutor
+
+    # the frozen evaluation's programs compile here while each learner trains
+    warm_pool, warmed = ThreadPoolExecutor(max_workers=1, thread_name_prefix="frozen"), set()
     for name, cfg in cfgs.items():
         if stop():
             raise Interrupted(stop.signum, f" before {name} started")
@@ -1019,6 +1051,7 @@ def _sweep(args, n_runs, cfgs, every, devices, out, previous, previous_cfgs, sto
             doc["comparisons"].update(_comparisons(per_runs, cfg))
             print(f"{name}: finished in the interrupted sweep, kept", file=sys.stderr)
             continue
+        warm = warm_frozen_eval(cfg, n_runs, args.frozen, warmed, warm_pool)
         try:
             res = run_algo(cfg, n_runs, int(args.seed), progress=not args.quiet,
                            ckpt_dir=out / "checkpoints" / name, ckpt_every=every,
@@ -1034,6 +1067,11 @@ def _sweep(args, n_runs, cfgs, every, devices, out, previous, previous_cfgs, sto
             print(f"{name}: stopped after {_STOP_AFTER} chunks (checkpoint kept)", file=sys.stderr)
             return 3
         summary, per_run, state = res
+        if warm is not None:
+            try:
+                warm.result()
+            except Exception:  # noqa: BLE001 - the evaluation below meets it again, and says
+                pass
         f_summary, f_per_run, f_extra = frozen_eval(cfg, state.agent, per_run["success"],
                                                     args.frozen)
         summary.update(f_summary)
