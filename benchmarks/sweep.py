@@ -505,12 +505,15 @@ def check_summary(args, cfgs: dict, n_runs: int, every: int, devices, out: Path)
 
 def run_algo(cfg, n_runs: int, seed: int, progress: bool = True, ckpt_dir: Path | None = None,
              ckpt_every: int = 0, stop_after: int | None = None, resume: bool = True, devices=None,
-             grid: dict | None = None, stop_requested=None, programs: dict | None = None):
+             grid: dict | None = None, stop_requested=None, programs: dict | None = None,
+             after_compile=None):
     """One algorithm over ``n_runs`` seeds. Returns (summary dict, per-run dict, state).
 
     ``programs`` (a dict the caller keeps across calls, e.g. one per sweep): where the
     previous call built the runner of this algorithm's program (an IM learner and then its
     plain ablation, ``protocol.shared_program``), that compiled runner is used again.
+    ``after_compile()`` is called once the full-size chunk has compiled, before the runs
+    start (the sweep starts background compiles there, so that they do not slow that one).
 
     ``grid`` ({traceable agent field: P values}, e.g. ``{"xi": [0, 0.1], "lam": [1, 1]}``)
     runs P grid points x ``n_runs`` seeds as one batch and one compile: run ``j`` is seed
@@ -551,8 +554,10 @@ def run_algo(cfg, n_runs: int, seed: int, progress: bool = True, ckpt_dir: Path 
     t0 = time.perf_counter()
     state = runner.init(keys, hyper)
     runner.compile_for(state)  # the full-size chunk
-    protocol.precompile_compactions(runner, state)  # the smaller ones, in the background
     compile_s = time.perf_counter() - t0
+    protocol.precompile_compactions(runner, state)  # the smaller ones, in the background
+    if after_compile is not None:
+        after_compile()
     meta = {"config": C.to_dict(cfg), "seed": seed, "n_runs": n_runs,
             **({"grid": {k: [float(x) for x in v] for k, v in grid.items()}} if grid else {})}
     start = 0
@@ -1051,12 +1056,16 @@ def _sweep(args, n_runs, cfgs, every, devices, out, previous, previous_cfgs, sto
             doc["comparisons"].update(_comparisons(per_runs, cfg))
             print(f"{name}: finished in the interrupted sweep, kept", file=sys.stderr)
             continue
-        warm = warm_frozen_eval(cfg, n_runs, args.frozen, warmed, warm_pool)
+        warm = []  # started once the learner's chunk has compiled
+
+        def start_warm(cfg=cfg, warm=warm):
+            warm.append(warm_frozen_eval(cfg, n_runs, args.frozen, warmed, warm_pool))
+
         try:
             res = run_algo(cfg, n_runs, int(args.seed), progress=not args.quiet,
                            ckpt_dir=out / "checkpoints" / name, ckpt_every=every,
                            stop_after=_STOP_AFTER, devices=devices, stop_requested=stop,
-                           programs=programs)
+                           programs=programs, after_compile=start_warm)
         except CheckpointError as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
@@ -1067,9 +1076,9 @@ def _sweep(args, n_runs, cfgs, every, devices, out, previous, previous_cfgs, sto
             print(f"{name}: stopped after {_STOP_AFTER} chunks (checkpoint kept)", file=sys.stderr)
             return 3
         summary, per_run, state = res
-        if warm is not None:
+        if warm and warm[0] is not None:
             try:
-                warm.result()
+                warm[0].result()
             except Exception:  # noqa: BLE001 - the evaluation below meets it again, and says
                 pass
         f_summary, f_per_run, f_extra = frozen_eval(cfg, state.agent, per_run["success"],

@@ -469,10 +469,21 @@ def _forgetting(p, factor, cap, ridge):
     return jnp.where(jnp.trace(p) > cap * p.shape[0] / ridge, 1.0, factor)
 
 
+def _improved(u_now, f_s, abar, cfg: IMQELMConfig):
+    """a*(s) (eq. 8) from the action ELM's output ``u_now`` and the evaluation's F there."""
+    if cfg.actor_target == "gradient":
+        a_star = u_now + cfg.actor_step * f_s
+    else:
+        levels = _levels(cfg)
+        a_star = levels[jnp.argmax((levels - abar) * f_s)]
+    return jnp.clip(a_star, -cfg.actor_clip, cfg.actor_clip)
+
+
 def _learn(state: IMQELMState, obs, level, r_ex, next_obs, terminal, cfg: IMQELMConfig):
     """One recursive closed-form solve of each ELM for the transition ``(s, a, r, s')``
     (``level`` the applied force level). Returns the updated state (learned parts only)
-    and the diagnostics (V(t), H, R, the TD error, u(s), a*(s))."""
+    and the diagnostics (V(t), H, R, the TD error, u(s), a*(s)); with ``learn`` off, the
+    state as it is and the diagnostics of the ELMs as they are."""
     levels = _levels(cfg)
     k = cfg.n_hidden + 1
     vec = q_vector(state.q.beta)
@@ -486,6 +497,14 @@ def _learn(state: IMQELMState, obs, level, r_ex, next_obs, terminal, cfg: IMQELM
     v_fall = _fall_value(cfg)
     v_next = jnp.where(terminal, v_fall, v_boot)
     h, big_r = _reward(v_next, v_prev, _external(r_ex, next_obs, cfg), cfg)
+    if not cfg.learn:
+        # the no-learning controls: observe would drop any update, so none is computed;
+        # a*(s) is read off the evaluation ELM as it is
+        h_a = elm.features(state.actor, _actor_scale(obs, cfg), cfg.activation)
+        u_now = jnp.sum(h_a * state.actor.beta[:, 0])
+        a_star = _improved(u_now, _value_force(state.q, obs, abar, cfg)[1], abar, cfg)
+        return state, (v_next, h, big_r, motivation.td_error(r_ex, v_next, v_prev, cfg.gamma),
+                       u_now, a_star)
     c_forget = _forgetting(state.q_rls.p, cfg.critic_forgetting, cfg.critic_trace_cap,
                            cfg.ridge)
     if cfg.critic == "rls":
@@ -513,11 +532,7 @@ def _learn(state: IMQELMState, obs, level, r_ex, next_obs, terminal, cfg: IMQELM
     h_a = elm.features(state.actor, _actor_scale(obs, cfg), cfg.activation)
     u_now = jnp.sum(h_a * state.actor.beta[:, 0])
     _, f_s = _value_force(q, obs, abar, cfg)
-    if cfg.actor_target == "gradient":
-        a_star = u_now + cfg.actor_step * f_s
-    else:
-        a_star = levels[jnp.argmax((levels - abar) * f_s)]
-    a_star = jnp.clip(a_star, -cfg.actor_clip, cfg.actor_clip)
+    a_star = _improved(u_now, f_s, abar, cfg)
     a_forget = _forgetting(state.actor_rls.p, cfg.actor_forgetting, cfg.actor_trace_cap,
                            cfg.ridge)
     a_rls = elm.rls_update_one(state.actor_rls, h_a, a_star[None], a_forget)
@@ -539,7 +554,7 @@ def observe(state: IMQELMState, obs, action, r_ex, next_obs, terminal, active,
     if cfg.solver == "window":
         return _observe_only(state, obs, level, r_ex, next_obs, terminal, active, cfg)
     new, diag = _learn(state, obs, level, r_ex, next_obs, terminal, cfg)
-    if cfg.mirror:
+    if cfg.mirror and cfg.learn:
         new, _ = _learn(new, -obs, -level, r_ex, -next_obs, terminal, cfg)
     v_next, h, big_r, td, u_now, a_star = diag
     finite = (jnp.all(jnp.isfinite(new.q_rls.beta)) & jnp.all(jnp.isfinite(new.q_rls.p))

@@ -78,10 +78,21 @@ def test_observe_is_masked_and_learn_false_keeps_the_weights():
         np.testing.assert_array_equal(a, b)
     on, info, _ = imqelm.observe(st, *args, jnp.asarray(True), cfg)
     assert not np.allclose(on.q.beta, st.q.beta)
-    frozen, _, _ = imqelm.observe(st, *args, jnp.asarray(True), _cfg(actor_noise=0.5, learn=False))
+    off_cfg = _cfg(actor_noise=0.5, learn=False)
+    frozen, finfo, _ = imqelm.observe(st, *args, jnp.asarray(True), off_cfg)
     np.testing.assert_array_equal(frozen.q.beta, st.q.beta)
     np.testing.assert_array_equal(frozen.actor.beta, st.actor.beta)
+    jax.tree.map(np.testing.assert_array_equal, frozen._replace(trial_t=st.trial_t, t=st.t), st)
     assert int(frozen.trial_t) == 1
+    # no update is computed, the diagnostics are those before it; a* is read off the
+    # evaluation ELM as it is
+    for name in ("v", "h", "big_r", "td"):
+        np.testing.assert_array_equal(getattr(finfo, name), getattr(info, name))
+    obs_s = imqelm.actor_output(st.actor, s, off_cfg)
+    abar = imqelm.mean_level(obs_s, st.sigma, off_cfg)
+    f_now = imqelm.evaluation(st.q, st.actor, st.sigma, s, off_cfg)[1]
+    a_star = imqelm._improved(obs_s, f_now, abar, off_cfg)
+    np.testing.assert_allclose(finfo.r_in, motivation.internal_error(obs_s, a_star), rtol=1e-6)
     # eq. 1 on the evaluation of the state reached, eq. 6's reward
     np.testing.assert_allclose(info.h, motivation.orientation(info.v, cfg.lam), rtol=1e-6)
     np.testing.assert_allclose(info.big_r, cfg.xi * info.h - 1.0, rtol=1e-5)
