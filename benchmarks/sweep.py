@@ -505,15 +505,12 @@ def check_summary(args, cfgs: dict, n_runs: int, every: int, devices, out: Path)
 
 def run_algo(cfg, n_runs: int, seed: int, progress: bool = True, ckpt_dir: Path | None = None,
              ckpt_every: int = 0, stop_after: int | None = None, resume: bool = True, devices=None,
-             grid: dict | None = None, stop_requested=None, programs: dict | None = None,
-             after_compile=None):
+             grid: dict | None = None, stop_requested=None, programs: dict | None = None):
     """One algorithm over ``n_runs`` seeds. Returns (summary dict, per-run dict, state).
 
     ``programs`` (a dict the caller keeps across calls, e.g. one per sweep): where the
     previous call built the runner of this algorithm's program (an IM learner and then its
     plain ablation, ``protocol.shared_program``), that compiled runner is used again.
-    ``after_compile()`` is called once the full-size chunk has compiled, before the runs
-    start (the sweep starts background compiles there, so that they do not slow that one).
 
     ``grid`` ({traceable agent field: P values}, e.g. ``{"xi": [0, 0.1], "lam": [1, 1]}``)
     runs P grid points x ``n_runs`` seeds as one batch and one compile: run ``j`` is seed
@@ -556,8 +553,6 @@ def run_algo(cfg, n_runs: int, seed: int, progress: bool = True, ckpt_dir: Path 
     runner.compile_for(state)  # the full-size chunk
     compile_s = time.perf_counter() - t0
     protocol.precompile_compactions(runner, state)  # the smaller ones, in the background
-    if after_compile is not None:
-        after_compile()
     meta = {"config": C.to_dict(cfg), "seed": seed, "n_runs": n_runs,
             **({"grid": {k: [float(x) for x in v] for k, v in grid.items()}} if grid else {})}
     start = 0
@@ -765,34 +760,6 @@ def frozen_eval(cfg, agents, success, frozen: dict | None):
         summary["chatter_fell_fraction"] = float(1.0 - bal.mean())
     summary["frozen_eval_s"] = time.perf_counter() - t0
     return summary, per_run, extra
-
-
-def warm_frozen_eval(cfg, n_runs: int, frozen: dict | None, seen: set, pool):
-    """Starts, on ``pool``, :func:`frozen_eval` of ``n_runs`` untrained controllers of
-    ``cfg``'s learner (all zeros, all "successful"; nothing it computes is kept), so that
-    its programs compile while the learner trains and the evaluation after training finds
-    them compiled (the same programs, :func:`imqelm_jax.robustness.shared`: no result
-    changes). None where there is nothing to evaluate or ``seen`` (the policy signatures
-    already warmed in this sweep) has the policy: its programs are compiled already."""
-    import jax
-    import jax.numpy as jnp
-
-    from envs.base import ROBOTS
-    from imqelm_jax import protocol
-    from imqelm_jax import robustness as rb
-
-    if frozen is None or cfg.env not in ROBOTS:
-        return None
-    keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(0), i))(
-        jnp.arange(n_runs))
-    shapes = jax.eval_shape(jax.vmap(lambda k: protocol.init_run(k, cfg).agent), keys)
-    agents = jax.tree.map(lambda x: np.zeros(x.shape, x.dtype), shapes)
-    sig = rb.policy_signature(rb.policy(cfg.algo, cfg.agent),
-                              jax.tree.map(lambda x: jnp.asarray(x[0]), agents))
-    if sig in seen:
-        return None
-    seen.add(sig)
-    return pool.submit(frozen_eval, cfg, agents, np.ones(n_runs, bool), frozen)
 
 
 def format_table(results: dict, n_runs: int, env: str) -> str:
@@ -1037,10 +1004,6 @@ def _sweep(args, n_runs, cfgs, every, devices, out, previous, previous_cfgs, sto
 
     stop.deferred = True  # a signal in the loop ends the chunk, then checkpoints
     programs: dict = {}  # this sweep's latest compiled runner (run_algo)
-    from concurrent.futures import ThreadPoolExecutor
-
-    # the frozen evaluation's programs compile here while each learner trains
-    warm_pool, warmed = ThreadPoolExecutor(max_workers=1, thread_name_prefix="frozen"), set()
     for name, cfg in cfgs.items():
         if stop():
             raise Interrupted(stop.signum, f" before {name} started")
@@ -1056,16 +1019,11 @@ def _sweep(args, n_runs, cfgs, every, devices, out, previous, previous_cfgs, sto
             doc["comparisons"].update(_comparisons(per_runs, cfg))
             print(f"{name}: finished in the interrupted sweep, kept", file=sys.stderr)
             continue
-        warm = []  # started once the learner's chunk has compiled
-
-        def start_warm(cfg=cfg, warm=warm):
-            warm.append(warm_frozen_eval(cfg, n_runs, args.frozen, warmed, warm_pool))
-
         try:
             res = run_algo(cfg, n_runs, int(args.seed), progress=not args.quiet,
                            ckpt_dir=out / "checkpoints" / name, ckpt_every=every,
                            stop_after=_STOP_AFTER, devices=devices, stop_requested=stop,
-                           programs=programs, after_compile=start_warm)
+                           programs=programs)
         except CheckpointError as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
@@ -1076,11 +1034,6 @@ def _sweep(args, n_runs, cfgs, every, devices, out, previous, previous_cfgs, sto
             print(f"{name}: stopped after {_STOP_AFTER} chunks (checkpoint kept)", file=sys.stderr)
             return 3
         summary, per_run, state = res
-        if warm and warm[0] is not None:
-            try:
-                warm[0].result()
-            except Exception:  # noqa: BLE001 - the evaluation below meets it again, and says
-                pass
         f_summary, f_per_run, f_extra = frozen_eval(cfg, state.agent, per_run["success"],
                                                     args.frozen)
         summary.update(f_summary)

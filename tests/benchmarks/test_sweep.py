@@ -1,7 +1,6 @@
 import json
 import subprocess
 import sys
-from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -218,28 +217,3 @@ def test_frozen_eval_settle_times_falls_and_median_controller(monkeypatch):
     summary, per_run, _ = sweep.frozen_eval(cfg, gains * 0, success, frozen)
     assert np.isnan(summary["settle_time_s_median"]) and summary["settled_fraction"] == 0.0
     assert np.isnan(summary["rms_theta_dot_median"])
-
-
-def test_frozen_eval_programs_warm_while_training_once_per_policy():
-    """warm_frozen_eval runs the frozen evaluation of untrained (zero) controllers in the
-    background, once per greedy policy of a sweep: q-elm's and random-search's policy is
-    im-q-elm's, so only the first warms; no frozen evaluation or no robot, nothing."""
-    from concurrent.futures import ThreadPoolExecutor
-
-    from imqelm_jax import config as C
-
-    frozen = {"theta0_rad": 0.1, "horizon_s": 1.0, "steps": 100, "chatter_trials": 2,
-              "chatter_seed": 1}
-    base = C.preset("paper")
-    seen: set = set()
-    with ThreadPoolExecutor(max_workers=1) as pool:
-        warm = sweep.warm_frozen_eval(C.for_algo(base, "im-q-elm"), 8, frozen, seen, pool)
-        summary, per_run, _ = warm.result()
-        assert summary["frozen_eval_s"] > 0 and per_run["settle_time_s"].shape == (8,)
-        for algo in ("q-elm", "random-search"):
-            assert sweep.warm_frozen_eval(C.for_algo(base, algo), 8, frozen, seen, pool) is None
-        assert len(seen) == 1
-        assert sweep.warm_frozen_eval(C.for_algo(base, "im-q-elm"), 8, None, set(), pool) is None
-        cart = C.for_algo(C.preset("paper"), "adhdp")
-        assert sweep.warm_frozen_eval(replace(cart, env="cartpole"), 8, frozen, set(),
-                                      pool) is None
