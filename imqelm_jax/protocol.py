@@ -734,10 +734,10 @@ def compaction_sizes(runner: Runner, n: int, min_batch: int = MIN_BATCH) -> list
 def precompile_compactions(runner: Runner, state: RunState,
                            min_batch: int = MIN_BATCH) -> None:
     """Starts compiling, in the background, the chunk of every size :func:`run_batch` can
-    compact ``state``'s batch to (:meth:`Runner.precompile`): called before the
-    full-size compile, they compile beside it on a second core and are ready before the
-    batch shrinks, where the compile started at half the batch made a sweep wait for it
-    (7-8 s a size). The same executables: no result changes."""
+    compact ``state``'s batch to (:meth:`Runner.precompile`): called right after the
+    full-size compile (``benchmarks.sweep.run_algo``), they compile while the full batch
+    runs and are ready before it shrinks, where the compile started at half the batch
+    made a sweep wait for it (7-8 s a size). The same executables: no result changes."""
     for size in compaction_sizes(runner, int(state.done.shape[0]), min_batch):
         runner.precompile(state, size)
 

@@ -86,7 +86,7 @@ class ADHDPConfig:
     # fixed hidden layers leave (the critic's cycles in closed form, the action net's as a
     # scalar recursion: _critic_cycles_frozen, _action_cycles_frozen); "autodiff", by
     # jax.grad through both nets, every cycle (the same steps in exact arithmetic; about
-    # 10x slower, because a vmapped loop runs to the slowest run's cycle count)
+    # 4x slower, because a vmapped loop runs to the slowest run's cycle count)
     frozen_cycles: str = "reduced"
     # the reward r(t): "failure" (Si & Wang: -1 on a fall, else 0) or "band" (the paper's
     # §4.1 r_ex: 0 inside |theta| < 0.025 rad, else -1; -1 on a fall)
