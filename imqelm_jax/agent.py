@@ -34,6 +34,10 @@ from imqelm_jax import elm, motivation
 from imqelm_jax.config import AgentConfig
 
 OBS_SIZE = 4
+#: the plain form (``intrinsic`` false) computes what the IM form computes at xi = 0, bit
+#: for bit (xi enters only eq. 6's ``xi H``), so the two can run as one program with xi
+#: traced (``protocol.shared_program``; tests/imqelm_jax/test_protocol.py)
+PLAIN_IS_XI_ZERO = True
 
 
 class Replay(NamedTuple):

@@ -25,6 +25,8 @@ def test_sweep_writes_results_json(tmp_path, capsys):
         assert r["n_runs"] == 3 and 0 <= r["success_rate"] <= 1
         assert len(r["per_run"]["trial_lengths"]) == 3
     assert doc["configs"]["q-discrete"]["agent"]["intrinsic"] is False
+    # the plain ablation ran its IM twin's compiled program (agent.PLAIN_IS_XI_ZERO)
+    assert algos["q-discrete"]["program_shared_with"] == "im-q-discrete"
     assert "im-q-discrete minus q-discrete" in doc["comparisons"]
     out = capsys.readouterr().out
     assert "paper: IM-Q-ELM" in out and "im-q-discrete" in out

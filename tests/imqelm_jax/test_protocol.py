@@ -299,7 +299,8 @@ def test_training_perturbations_are_for_the_robots_only():
         C.validate(cfg)
 
 
-@pytest.mark.parametrize("im,plain", [("im-q-elm", "q-elm"), ("im-elm-ac-grad", "elm-ac-grad")])
+@pytest.mark.parametrize("im,plain", [("im-q-elm", "q-elm"), ("im-elm-ac-grad", "elm-ac-grad"),
+                                     ("im-q-discrete", "q-discrete")])
 def test_plain_ablation_in_its_im_twins_program_gives_the_same_runs(im, plain):
     """protocol.shared_program: the plain form run as the IM form's program with xi traced
     at 0 (and the IM form with its own xi traced) gives every run's result, traces and
@@ -321,5 +322,4 @@ def test_plain_ablation_in_its_im_twins_program_gives_the_same_runs(im, plain):
 
 
 def test_algorithms_without_the_declaration_share_no_program():
-    assert P.shared_program(C.for_algo(C.preset("paper"), "im-q-discrete")) is None
     assert P.shared_program(C.for_algo(C.preset("paper"), "ase-ace")) is None
