@@ -487,7 +487,8 @@ def _learn(state: IMQELMState, obs, level, r_ex, next_obs, terminal, cfg: IMQELM
     levels = _levels(cfg)
     k = cfg.n_hidden + 1
     vec = q_vector(state.q.beta)
-    abar = mean_level(actor_output(state.actor, obs, cfg), state.sigma, cfg)
+    u_s = actor_output(state.actor, obs, cfg)
+    abar = mean_level(u_s, state.sigma, cfg)
     h_s = q_features(state.q, obs, abar, cfg)
     x_sa = phi(h_s, cfg.f_scale * (level - abar))
     v_prev = jnp.sum(h_s * state.q.beta[:, 0])
@@ -500,11 +501,9 @@ def _learn(state: IMQELMState, obs, level, r_ex, next_obs, terminal, cfg: IMQELM
     if not cfg.learn:
         # the no-learning controls: observe would drop any update, so none is computed;
         # a*(s) is read off the evaluation ELM as it is
-        h_a = elm.features(state.actor, _actor_scale(obs, cfg), cfg.activation)
-        u_now = jnp.sum(h_a * state.actor.beta[:, 0])
-        a_star = _improved(u_now, _value_force(state.q, obs, abar, cfg)[1], abar, cfg)
+        a_star = _improved(u_s, _value_force(state.q, obs, abar, cfg)[1], abar, cfg)
         return state, (v_next, h, big_r, motivation.td_error(r_ex, v_next, v_prev, cfg.gamma),
-                       u_now, a_star)
+                       u_s, a_star)
     c_forget = _forgetting(state.q_rls.p, cfg.critic_forgetting, cfg.critic_trace_cap,
                            cfg.ridge)
     if cfg.critic == "rls":
