@@ -431,9 +431,15 @@ def _coerce(key: str, value: Any, like: Any) -> Any:
             return int(value)
         if isinstance(like, float):
             return float(value)
-        if isinstance(like, tuple):  # "" is the empty tuple
-            return tuple(float(v) for v in value.split(",")) if value.strip() else ()
+        if isinstance(like, tuple):  # "" is the empty tuple; (...) and [...] are accepted
+            text = value.strip().removeprefix("(").removesuffix(")")
+            text = text.removeprefix("[").removesuffix("]").strip()
+            return tuple(float(v) for v in text.split(",")) if text else ()
     except ValueError:
+        if isinstance(like, tuple):
+            raise ConfigError(f"{key} must be numbers separated by commas (e.g. "
+                              f"{','.join(str(v) for v in like) or '0.1,1'}), got {value!r}"
+                              ) from None
         raise ConfigError(f"{key} must be a {type(like).__name__}, got {value!r}") from None
     return value
 

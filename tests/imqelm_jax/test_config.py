@@ -105,3 +105,14 @@ def test_realistic_preset_is_the_paper_learner_on_the_built_robot():
         assert cfg.agent.keep_after == 1000 and cfg.agent.commit_after == 1000
     # domain randomisation scales the robot, so it is allowed on both robots
     C.validate(replace(real, protocol=replace(real.protocol, randomise_params=0.1)))
+
+
+def test_tuple_overrides_take_commas_with_or_without_brackets():
+    for text in ("0.1,1,2,1", "(0.1, 1, 2, 1)", "[0.1,1,2,1]"):
+        cfg = C.with_overrides(C.preset("paper"), {"agent.actor_obs_scale": text})
+        assert cfg.agent.actor_obs_scale == (0.1, 1.0, 2.0, 1.0)
+    assert C.with_overrides(C.preset("paper"), {"agent.actor_obs_scale": ""}
+                            ).agent.actor_obs_scale == ()
+    with pytest.raises(C.ConfigError, match="agent.obs_scale must be numbers separated by "
+                                            "commas"):
+        C.with_overrides(C.preset("paper"), {"agent.obs_scale": "0.1;1;1;1"})
