@@ -101,7 +101,8 @@ class IMQELMConfig:
     # band's width and a tenth of it per step, so that the random hidden units bend inside
     # the states a balancing robot visits (with Si & Wang's 12 deg, 120 deg/s they are
     # nearly linear there, and V cannot be peaked at the upright: the fit then sees no
-    # action gap; docs/learning.md)
+    # action gap; docs/learning.md). With x at 10 m (V nearly flat over the floor, as the
+    # reward is) a quarter fewer falls, but less robust controllers (session 13, same doc)
     obs_scale: tuple[float, float, float, float] = (0.025, 0.25, 0.25, 0.25)
     # the action ELM's own input scale (empty: obs_scale). A balancing force is nearly
     # linear in the state; at the evaluation ELM's narrow scale the actor's random units
