@@ -73,6 +73,9 @@ VARIANTS: dict[str, tuple[str, dict, dict]] = {
     "paper-wide-scale": ("the evaluation ELM's inputs scaled by Si & Wang's 12 deg, 120 deg/s, "
                          "2.4 m, 1.5 m/s (its hidden units nearly linear where the robot "
                          "balances)", {"agent.obs_scale": "0.2094,2.094,2.4,1.5"}, {}),
+    "paper-x-blind-eval": ("the evaluation ELM's x input scaled by 10 m instead of 0.25 m (V "
+                           "nearly flat in x over the floor, as the reward is; session 13)",
+                           {"agent.obs_scale": "0.025,0.25,10,0.25"}, {}),
     "paper-no-noise-decay": ("exploration noise 0.5 throughout (no decay per fall)",
                              {"agent.noise_decay": 1.0}, {}),
     "paper-fall-eq2": ("a fall valued as eq. 2's -1/(1 - gamma) (fall_scale 1)",
