@@ -20,7 +20,7 @@ What it transcribes, per step, for ``imqelm.IMQELMConfig``'s defaults (the "pape
   ``critic='rls'`` the RLS fit of the eq. 7 target), with eq. 1's H and eq. 6's R on
   ``V(s')`` (a fall valued ``fall_scale`` times ``-1/(1-gamma)``);
 * the action ELM's RLS update toward ``u + actor_step F(s)`` (or the greedy level),
-  clipped to ``actor_clip``;
+  clipped to ``actor_clip``, F shrunk by ``actor_deadband`` (a soft threshold);
 * all of it twice with ``mirror``: the transition, then ``(-s, -a, r, -s')`` on the
   updated weights; an update with a non-finite result is dropped;
 * after a fall: the noise decayed, and with ``reinit_when_stuck`` both ELMs re-drawn when
@@ -211,8 +211,12 @@ class Agent:
         h_a = self.actor_features(obs)
         u_now = float(h_a @ self.a_beta)
         _, f_s, abar2, _ = self.evaluation(q_vec, obs)
+        if c.actor_deadband:  # only the part of F beyond it
+            f_s = float(np.sign(f_s) * max(abs(f_s) - c.actor_deadband, 0.0))
         if c.actor_target == "gradient":
             a_star = u_now + c.actor_step * f_s
+        elif c.actor_deadband and f_s == 0:
+            a_star = u_now
         else:
             a_star = float(self.levels[np.argmax((self.levels - abar2) * f_s)])
         a_star = min(max(a_star, -c.actor_clip), c.actor_clip)

@@ -150,6 +150,13 @@ class IMQELMConfig:
     actor_trace_cap: float = 0.0
     actor_target: str = "gradient"  # "gradient": u + actor_step F; "greedy": argmax_a Q
     actor_step: float = 1.0
+    # the action ELM follows only the part of F beyond this (a soft threshold, in force
+    # levels: F -> sign(F) max(0, |F| - actor_deadband)). F is fitted from the exploration
+    # noise alone, so where the true slope is nil its estimate is noise, and an action ELM
+    # that follows every estimate random-walks away from a controller that balances (the
+    # tolerance of Si & Wang's action cycles plays this part in the gradient reading).
+    # 0: every F is followed (docs/learning.md, session 14)
+    actor_deadband: float = 0.0
     actor_clip: float = 2.0  # |u*| <= this
     # a fall is valued fall_scale times eq. 2's -1/(1 - gamma) (see observe)
     fall_scale: float = 2.0
@@ -243,6 +250,7 @@ def validate(cfg: IMQELMConfig, prefix: str = "agent.") -> IMQELMConfig:
     _check_number(p + "f_scale", cfg.f_scale, 0.0, 1e6, lo_open=True)
     _check_number(p + "fall_scale", cfg.fall_scale, 0.0, 1e3)
     _check_number(p + "actor_step", cfg.actor_step, 0.0, 1e3)
+    _check_number(p + "actor_deadband", cfg.actor_deadband, 0.0, 10.0)
     _check_number(p + "actor_clip", cfg.actor_clip, 0.0, 1e3, lo_open=True)
     _check_bool(p + "learn", cfg.learn)
     _check_bool(p + "actor_zero_bias", cfg.actor_zero_bias)
@@ -470,13 +478,24 @@ def _forgetting(p, factor, cap, ridge):
     return jnp.where(jnp.trace(p) > cap * p.shape[0] / ridge, 1.0, factor)
 
 
+def _shrunk(f_s, cfg: IMQELMConfig):
+    """F beyond ``actor_deadband`` (a soft threshold; F itself at 0)."""
+    if not cfg.actor_deadband:
+        return f_s
+    return jnp.sign(f_s) * jnp.maximum(jnp.abs(f_s) - cfg.actor_deadband, 0.0)
+
+
 def _improved(u_now, f_s, abar, cfg: IMQELMConfig):
-    """a*(s) (eq. 8) from the action ELM's output ``u_now`` and the evaluation's F there."""
+    """a*(s) (eq. 8) from the action ELM's output ``u_now`` and the evaluation's F there
+    (within ``actor_deadband`` of 0, the action ELM's own output)."""
+    f_s = _shrunk(f_s, cfg)
     if cfg.actor_target == "gradient":
         a_star = u_now + cfg.actor_step * f_s
     else:
         levels = _levels(cfg)
         a_star = levels[jnp.argmax((levels - abar) * f_s)]
+        if cfg.actor_deadband:
+            a_star = jnp.where(f_s == 0, u_now, a_star)
     return jnp.clip(a_star, -cfg.actor_clip, cfg.actor_clip)
 
 
@@ -586,7 +605,8 @@ def _observe_only(state: IMQELMState, obs, level, r_ex, next_obs, terminal, acti
     v_next = jnp.where(terminal, _fall_value(cfg), v_n)
     h, big_r = _reward(v_next, v_prev, _external(r_ex, next_obs, cfg), cfg)
     u_now = actor_output(state.actor, obs, cfg)
-    a_star = jnp.clip(u_now + cfg.actor_step * f_s, -cfg.actor_clip, cfg.actor_clip)
+    a_star = jnp.clip(u_now + cfg.actor_step * _shrunk(f_s, cfg), -cfg.actor_clip,
+                      cfg.actor_clip)
     new = state._replace(trial_t=state.trial_t + 1, t=state.t + 1)
     new = jax.tree.map(lambda a, b: jnp.where(active, a, b), new, state)
     info = StepInfo(v=v_next.astype(f32), h=h.astype(f32), big_r=big_r.astype(f32),
@@ -668,7 +688,8 @@ def _window_iteration(state: IMQELMState, rows, cfg: IMQELMConfig) -> IMQELMStat
     beta_a = actor.beta[:, 0]
     u = jnp.sum(h_a * beta_a, axis=1)
     f_s = jax.vmap(lambda o: evaluation(q, actor, sigma, o, cfg)[1])(obs)
-    target = jnp.clip(u + cfg.actor_step * f_s, -cfg.actor_clip, cfg.actor_clip)
+    target = jnp.clip(u + cfg.actor_step * _shrunk(f_s, cfg), -cfg.actor_clip,
+                      cfg.actor_clip)
     gram = _gram(h_a, h_a, w) + cfg.ridge * jnp.eye(k)
     rhs = jnp.sum((w * target)[:, None] * h_a, axis=0) + cfg.ridge * beta_a
     beta_a = jnp.linalg.solve(gram, rhs)[:, None]

@@ -49,6 +49,9 @@ CONFIGS = {
     "trace-caps": {"critic_trace_cap": 1e-9, "actor_trace_cap": 1e9},
     # trials of about 10 steps here: most steps after the 4th of a trial are not learned
     "commit-after": {"commit_after": 4},
+    # F within the deadband is not followed (its part beyond it is)
+    "actor-deadband": {"actor_deadband": 0.05},
+    "actor-deadband-greedy": {"actor_deadband": 0.05, "actor_target": "greedy"},
 }
 
 

@@ -278,10 +278,47 @@ def test_redraw_when_stuck_gives_new_hidden_layers():
                                          ("window", 0), ("window_iters", 0),
                                          ("x_cost", -1.0), ("x_band", 0.0),
                                          ("critic_trace_cap", -1.0), ("keep_after", -1),
-                                         ("actor_trace_cap", -0.5)])
+                                         ("actor_trace_cap", -0.5),
+                                         ("actor_deadband", -0.1)])
 def test_bad_config_names_the_field(field, value):
     with pytest.raises(C.ConfigError, match=f"agent.{field}"):
         imqelm.validate(_cfg(**{field: value}))
+
+
+@pytest.mark.parametrize("target", ["gradient", "greedy"])
+def test_the_action_elm_follows_only_the_part_of_f_beyond_the_deadband(target):
+    cfg = _cfg(actor_deadband=0.1, actor_target=target, actor_step=1.0)
+    u, abar = jnp.float32(0.3), jnp.float32(0.3)
+    # within the band: the action ELM's own output is its target
+    assert float(imqelm._improved(u, jnp.float32(0.08), abar, cfg)) == pytest.approx(0.3)
+    assert float(imqelm._improved(u, jnp.float32(-0.1), abar, cfg)) == pytest.approx(0.3)
+    got = float(imqelm._improved(u, jnp.float32(-0.25), abar, cfg))
+    if target == "gradient":  # beyond it, the step by the excess
+        assert got == pytest.approx(0.15)
+    else:  # beyond it, the greedy level (F < 0: the lowest)
+        assert got == pytest.approx(-1.0)
+    # no deadband: every F is followed
+    plain = _cfg(actor_target=target, actor_step=1.0)
+    want = 0.38 if target == "gradient" else 1.0
+    assert float(imqelm._improved(u, jnp.float32(0.08), abar, plain)) == pytest.approx(want)
+
+
+def test_the_deadband_leaves_the_action_elm_alone_where_f_is_small():
+    # one transition whose F at s is inside a wide band: the RLS target is u(s) itself, so
+    # the action ELM's output there does not move (its inverse Gram matrix still does)
+    cfg = _cfg(actor_deadband=10.0, mirror=False)
+    st = imqelm.init(jax.random.PRNGKey(0), cfg)
+    obs = jnp.array([0.01, -0.1, 0.05, 0.02], jnp.float32)
+    nxt = obs * 1.1
+    new, _, _ = imqelm.observe(st, obs, jnp.asarray(12), jnp.float32(-1.0), nxt,
+                               jnp.asarray(False), jnp.asarray(True), cfg)
+    before = float(imqelm.actor_output(st.actor, obs, cfg))
+    after = float(imqelm.actor_output(new.actor, obs, cfg))
+    assert after == pytest.approx(before, abs=1e-6)
+    assert not np.allclose(np.asarray(new.actor_rls.p), np.asarray(st.actor_rls.p))
+    moved = imqelm.observe(st, obs, jnp.asarray(12), jnp.float32(-1.0), nxt,
+                           jnp.asarray(False), jnp.asarray(True), _cfg(mirror=False))[0]
+    assert not np.allclose(np.asarray(moved.actor.beta), np.asarray(st.actor.beta))
 
 
 def test_mirror_needs_symmetric_levels():
