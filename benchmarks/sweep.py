@@ -387,9 +387,10 @@ def _kept(old: dict | None, old_cfg, cfg, n_runs: int) -> bool:
 
 def same_config(stored, cfg) -> bool:
     """Whether a config a checkpoint or results.json stored (``to_dict``, through JSON) is
-    ``cfg``. A field the stored one lacks (added to the code since) counts as its default,
-    which is how the code behaved before the field existed: a sweep interrupted before an
-    upgrade resumes after it."""
+    ``cfg``. A field the stored one lacks (added to the code since) counts as the value
+    the code behaved as before the field existed (its default, or the config class's
+    ``ABSENT_AS``): a sweep interrupted before an upgrade resumes after it when the upgrade
+    did not change what it computes."""
     from imqelm_jax import config as C
 
     want = json.loads(json.dumps(C.to_dict(cfg)))

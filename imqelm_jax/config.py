@@ -362,13 +362,15 @@ def _realistic() -> Config:
     trials; 256 seeds: 98.4 % against 94.1 %, docs/realistic.md); and, once a trial has
     lasted 1000 steps, neither exploration noise nor update until it ends
     (``commit_after``: 256 seeds: 100 % after a median of 19.5 falls against 98.4 % after
-    28.5, frozen nominal 94.1 % against 90.9 %; docs/realistic.md)."""
+    28.5, frozen nominal 94.1 % against 90.9 %; docs/realistic.md). No deadband on F: the
+    paper preset's 0.1 is four of this preset's levels wide, and cost falls here (256 seeds:
+    median 22 against 19.5, session 14)."""
     from imqelm_jax import imqelm
 
     levels = tuple(round(0.025 * i, 3) for i in range(-10, 11))
     return Config(algo="im-q-elm", env="nxtway",
                   agent=imqelm.IMQELMConfig(force_levels=levels, keep_after=1000,
-                                            commit_after=1000),
+                                            commit_after=1000, actor_deadband=0.0),
                   protocol=_TESTED)
 
 
@@ -475,7 +477,10 @@ def from_dict(d: dict) -> Config:
                               f"re-run it, or read it as {old!r}")
         raise ConfigError(f"agent config of {algo!r} has unknown fields "
                           f"{', '.join(sorted(set(d['agent']) - known))}")
-    agent = cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d["agent"].items()})
+    # a field the stored config lacks takes the value the code had before the field existed
+    # where that is not today's default (the class's ABSENT_AS), else today's default
+    stored = {**getattr(cls, "ABSENT_AS", {}), **d["agent"]}
+    agent = cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in stored.items()})
     protocol = ProtocolConfig(**d["protocol"])
     return Config(env=d["env"], algo=d["algo"], agent=agent, protocol=protocol,
                   env_overrides=tuple(tuple(p) for p in d.get("env_overrides", ())))

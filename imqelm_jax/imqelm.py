@@ -38,7 +38,7 @@ Batch (Moore-Penrose) and recursive forms give the same weights
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
 import chex
 import jax
@@ -155,8 +155,9 @@ class IMQELMConfig:
     # noise alone, so where the true slope is nil its estimate is noise, and an action ELM
     # that follows every estimate random-walks away from a controller that balances (the
     # tolerance of Si & Wang's action cycles plays this part in the gradient reading).
-    # 0: every F is followed (docs/learning.md, session 14)
-    actor_deadband: float = 0.0
+    # (0: every F is followed). 0.1, a force level's width, measured in session 14 on 256
+    # seeds: median falls 11 -> 9, frozen nominal 98.4 -> 99.8 % (docs/learning.md)
+    actor_deadband: float = 0.1
     actor_clip: float = 2.0  # |u*| <= this
     # a fall is valued fall_scale times eq. 2's -1/(1 - gamma) (see observe)
     fall_scale: float = 2.0
@@ -195,6 +196,12 @@ class IMQELMConfig:
     window: int = 2048
     window_iters: int = 1
     solve_every: int = 64  # the protocol's block length
+
+    #: a stored config (a checkpoint's, a results.json's) that lacks one of these fields was
+    #: written before it existed, when the code behaved as this value, not as today's
+    #: default (``config.from_dict``): a resumed pre-session-14 sweep goes on without the
+    #: deadband it was trained without
+    ABSENT_AS: ClassVar[dict] = {"actor_deadband": 0.0}
 
     @property
     def n_actions(self) -> int:

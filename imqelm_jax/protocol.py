@@ -324,7 +324,11 @@ def _advance(rs: RunState, u: chex.Array, cfg: Config, params, agent_lib):
     learned_fall = fell & ~testing
     if _split_failure(agent_lib):
         agent = agent_lib.end_trial(agent, active & (learned_fall | enter), a_cfg)
-        need_redraw = active & learned_fall & agent_lib.needs_redraw(agent, a_cfg)
+        # a failed test also asks the stall rule: the history holds the training trials
+        # that passed, so a draw whose frozen controller fails its tests again and again
+        # (one that balances only with its exploration noise) is re-drawn, not trained on
+        # to max_steps
+        need_redraw = active & fell & agent_lib.needs_redraw(agent, a_cfg)
     else:
         agent = agent_lib.on_failure(agent, active & learned_fall, a_cfg)
         need_redraw = jnp.zeros((), bool)

@@ -116,3 +116,20 @@ def test_tuple_overrides_take_commas_with_or_without_brackets():
     with pytest.raises(C.ConfigError, match="agent.obs_scale must be numbers separated by "
                                             "commas"):
         C.with_overrides(C.preset("paper"), {"agent.obs_scale": "0.1;1;1;1"})
+
+
+def test_a_stored_config_without_a_later_field_reads_as_the_code_behaved_then():
+    """``actor_deadband`` came in session 14 with the default 0.1; a config stored before
+    it (no such field) was trained without a deadband, and reads back as 0, so that a
+    resumed sweep goes on as it began (benchmarks.sweep.same_config)."""
+    from benchmarks.sweep import same_config
+
+    paper = C.preset("paper")
+    assert paper.agent.actor_deadband == 0.1
+    stored = C.to_dict(paper)
+    old = {**stored, "agent": {k: v for k, v in stored["agent"].items()
+                               if k != "actor_deadband"}}
+    assert C.from_dict(old).agent.actor_deadband == 0.0
+    assert C.from_dict(stored).agent.actor_deadband == 0.1
+    assert not same_config(old, paper)
+    assert same_config(old, replace(paper, agent=replace(paper.agent, actor_deadband=0.0)))

@@ -298,7 +298,7 @@ def test_the_action_elm_follows_only_the_part_of_f_beyond_the_deadband(target):
     else:  # beyond it, the greedy level (F < 0: the lowest)
         assert got == pytest.approx(-1.0)
     # no deadband: every F is followed
-    plain = _cfg(actor_target=target, actor_step=1.0)
+    plain = _cfg(actor_target=target, actor_step=1.0, actor_deadband=0.0)
     want = 0.38 if target == "gradient" else 1.0
     assert float(imqelm._improved(u, jnp.float32(0.08), abar, plain)) == pytest.approx(want)
 
@@ -317,7 +317,8 @@ def test_the_deadband_leaves_the_action_elm_alone_where_f_is_small():
     assert after == pytest.approx(before, abs=1e-6)
     assert not np.allclose(np.asarray(new.actor_rls.p), np.asarray(st.actor_rls.p))
     moved = imqelm.observe(st, obs, jnp.asarray(12), jnp.float32(-1.0), nxt,
-                           jnp.asarray(False), jnp.asarray(True), _cfg(mirror=False))[0]
+                           jnp.asarray(False), jnp.asarray(True),
+                           _cfg(mirror=False, actor_deadband=0.0))[0]
     assert not np.allclose(np.asarray(moved.actor.beta), np.asarray(st.actor.beta))
 
 

@@ -323,3 +323,29 @@ def test_plain_ablation_in_its_im_twins_program_gives_the_same_runs(im, plain):
 
 def test_algorithms_without_the_declaration_share_no_program():
     assert P.shared_program(C.for_algo(C.preset("paper"), "ase-ace")) is None
+
+
+@pytest.mark.parametrize("history, redrawn", [((15000, 15000), True), ((194, 15000), False)])
+def test_a_failed_test_asks_the_stall_rule(history, redrawn):
+    """A test trial that falls is a fall of the run; the draw is re-drawn when the stall
+    rule holds on its training trials, so that a draw whose frozen controller fails its
+    tests again and again (it balances only with its exploration noise) is not trained on
+    to ``max_steps``: after two failed tests in a row the history holds two passed
+    training trials (the paper preset: 2 trials within 200 steps)."""
+    from envs import twip
+    from imqelm_jax import algorithms
+
+    cfg = _paper_small(1)
+    cfg = replace(cfg, protocol=replace(cfg.protocol, success_steps=15000))
+    lib = algorithms.get(cfg.algo).module
+    rs = P.init_run(_keys([0])[0], cfg)
+    y = twip.to_vector(rs.env_state).at[0].set(0.5)  # past the 12 degree threshold
+    rs = rs._replace(env_state=twip.from_vector(y, 0), trial_t=jnp.asarray(37, jnp.int32),
+                     test=rs.test._replace(on=jnp.asarray(True),
+                                           started=jnp.asarray(1, jnp.int32)),
+                     agent=rs.agent._replace(lengths=jnp.asarray(history, jnp.int32)))
+    _, params = P.env_params(cfg)
+    _, new, (reset, need_redraw) = P._advance(rs, jnp.float32(0.5), cfg, params, lib)
+    assert bool(reset) and int(new.failures) == 1 and int(new.test.falls) == 1
+    assert not bool(new.test.on)  # training resumes
+    assert bool(need_redraw) == redrawn
