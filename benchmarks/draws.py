@@ -41,13 +41,11 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.sweep import UsageError  # a bad option or input folder: one line, exit 2
+
 HELD_FROM = (200, 1000, 2000, 5000)
 #: the modules whose stall rule this replays, and whether a re-draw clears the history
 _RULES = {"imqelm_jax.imqelm": True, "imqelm_jax.baselines.adhdp": False}
-
-
-class UsageError(Exception):
-    """A bad option or input folder: one line, exit status 2."""
 
 
 def parse_args(argv):
