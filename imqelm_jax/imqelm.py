@@ -607,13 +607,12 @@ def _observe_only(state: IMQELMState, obs, level, r_ex, next_obs, terminal, acti
     """``solver = "window"``: the step's diagnostics (as :func:`_learn` reports them, from
     the ELMs as they are) and the transition, for :func:`store`; no update."""
     f32 = jnp.float32
-    v_prev, f_s, _ = evaluation(state.q, state.actor, state.sigma, obs, cfg)
+    v_prev, f_s, abar = evaluation(state.q, state.actor, state.sigma, obs, cfg)
     v_n, _, _ = evaluation(state.q, state.actor, state.sigma, next_obs, cfg)
     v_next = jnp.where(terminal, _fall_value(cfg), v_n)
     h, big_r = _reward(v_next, v_prev, _external(r_ex, next_obs, cfg), cfg)
     u_now = actor_output(state.actor, obs, cfg)
-    a_star = jnp.clip(u_now + cfg.actor_step * _shrunk(f_s, cfg), -cfg.actor_clip,
-                      cfg.actor_clip)
+    a_star = _improved(u_now, f_s, abar, cfg)
     new = state._replace(trial_t=state.trial_t + 1, t=state.t + 1)
     new = jax.tree.map(lambda a, b: jnp.where(active, a, b), new, state)
     info = StepInfo(v=v_next.astype(f32), h=h.astype(f32), big_r=big_r.astype(f32),
@@ -668,7 +667,8 @@ def _window_iteration(state: IMQELMState, rows, cfg: IMQELMConfig) -> IMQELMStat
     """One sweep of least-squares policy iteration over the window: the evaluation ELM's
     output weights moved by kappa toward the batch LSTD fixed point of the current policy
     (eqs. 4, 5, 7), then the action ELM's by the ridge-regularised Moore-Penrose solve
-    toward the improved actions ``u + actor_step F`` read off it (eq. 8), with the prior
+    toward the improved actions read off it (eq. 8, :func:`_improved`: ``u + actor_step
+    F`` or the greedy level, as ``actor_target`` says), with the prior
     pulling toward the weights it had."""
     obs, level, r_ex, next_obs, terminal, w = rows
     k = cfg.n_hidden + 1
@@ -695,8 +695,7 @@ def _window_iteration(state: IMQELMState, rows, cfg: IMQELMConfig) -> IMQELMStat
     beta_a = actor.beta[:, 0]
     u = jnp.sum(h_a * beta_a, axis=1)
     f_s = jax.vmap(lambda o: evaluation(q, actor, sigma, o, cfg)[1])(obs)
-    target = jnp.clip(u + cfg.actor_step * _shrunk(f_s, cfg), -cfg.actor_clip,
-                      cfg.actor_clip)
+    target = jax.vmap(lambda u_i, f_i, a_i: _improved(u_i, f_i, a_i, cfg))(u, f_s, abar)
     gram = _gram(h_a, h_a, w) + cfg.ridge * jnp.eye(k)
     rhs = jnp.sum((w * target)[:, None] * h_a, axis=0) + cfg.ridge * beta_a
     beta_a = jnp.linalg.solve(gram, rhs)[:, None]

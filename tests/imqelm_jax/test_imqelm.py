@@ -445,6 +445,41 @@ def test_window_solve_is_the_batch_lstd_fixed_point_of_the_recursive_form():
         np.testing.assert_array_equal(a, b)
 
 
+@pytest.mark.parametrize("target", ["gradient", "greedy"])
+def test_window_solve_moves_the_action_elm_toward_the_improved_action(target):
+    """The window solve's action-ELM step is the ridge solve toward ``_improved`` at each
+    stored state, as ``actor_target`` reads it (the greedy level, not u + F, when greedy),
+    with the prior pulling toward the weights it had."""
+    cfg = _cfg(solver="window", window=32, solve_every=32, mirror=False, actor_target=target,
+               actor_deadband=0.0, actor_step=1.0)
+    st = imqelm.init(jax.random.PRNGKey(3), cfg)
+    # an evaluation ELM with a nonzero slope F, so that the improved action is not u
+    st = st._replace(q=st.q._replace(beta=jax.random.normal(jax.random.PRNGKey(4),
+                                                            st.q.beta.shape)))
+    rng = np.random.default_rng(3)
+    n = 32
+    obs = jnp.asarray(rng.uniform(-0.05, 0.05, (n, 4)), jnp.float32)
+    block = (obs, jnp.zeros(n, jnp.float32), jnp.zeros(n, jnp.float32), obs * 0.9,
+             jnp.zeros(n, bool), jnp.ones(n, bool))
+    st = imqelm.store(st, block, cfg)
+    rows = imqelm._window_rows(st.buf, cfg)
+    new = imqelm._window_iteration(st, rows, cfg)
+    # by hand: the improved actions read off the updated evaluation ELM
+    ev = jax.vmap(lambda o: imqelm.evaluation(new.q, st.actor, st.sigma, o, cfg))
+    _, f_s, abar = ev(obs)
+    u = jax.vmap(lambda o: imqelm.actor_output(st.actor, o, cfg))(obs)
+    want_t = jax.vmap(lambda a, b, c: imqelm._improved(a, b, c, cfg))(u, f_s, abar)
+    if target == "greedy":
+        assert set(np.round(np.asarray(want_t), 6)) <= set(np.round(cfg.force_levels, 6))
+    h = jax.vmap(lambda o: elm.features(st.actor, imqelm._actor_scale(o, cfg),
+                                        cfg.activation))(obs)
+    k = h.shape[1]
+    beta0 = st.actor.beta[:, 0]
+    want = np.linalg.solve(np.asarray(h).T @ np.asarray(h) + cfg.ridge * np.eye(k),
+                           np.asarray(h).T @ np.asarray(want_t) + cfg.ridge * np.asarray(beta0))
+    np.testing.assert_allclose(new.actor.beta[:, 0], want, rtol=1e-4, atol=1e-5)
+
+
 def test_window_solver_runs_in_the_protocol_and_learns():
     cfg = C.preset("paper")
     cfg = replace(cfg, agent=replace(cfg.agent, solver="window", window=256, solve_every=32),
