@@ -20,7 +20,8 @@ What it transcribes, per step, for ``imqelm.IMQELMConfig``'s defaults (the "pape
   ``critic='rls'`` the RLS fit of the eq. 7 target), with eq. 1's H and eq. 6's R on
   ``V(s')`` (a fall valued ``fall_scale`` times ``-1/(1-gamma)``);
 * the action ELM's RLS update toward ``u + actor_step F(s)`` (or the greedy level),
-  clipped to ``actor_clip``, F shrunk by ``actor_deadband`` (a soft threshold);
+  clipped to ``actor_clip``, F shrunk by ``actor_deadband`` plus ``actor_deadband_se``
+  standard errors (a soft threshold);
 * all of it twice with ``mirror``: the transition, then ``(-s, -a, r, -s')`` on the
   updated weights; an update with a non-finite result is dropped;
 * after a fall: the noise decayed, and with ``reinit_when_stuck`` both ELMs re-drawn when
@@ -211,11 +212,17 @@ class Agent:
         h_a = self.actor_features(obs)
         u_now = float(h_a @ self.a_beta)
         _, f_s, abar2, _ = self.evaluation(q_vec, obs)
-        if c.actor_deadband:  # only the part of F beyond it
-            f_s = float(np.sign(f_s) * max(abs(f_s) - c.actor_deadband, 0.0))
+        band = c.actor_deadband
+        if c.actor_deadband_se:  # plus that many of F(s)'s standard errors
+            p_ff = q_p[k:, k:]
+            band += c.actor_deadband_se * c.f_scale * math.sqrt(max(float(h_s @ p_ff @ h_s),
+                                                                    0.0))
+        has_band = bool(c.actor_deadband or c.actor_deadband_se)
+        if has_band:  # only the part of F beyond it
+            f_s = float(np.sign(f_s) * max(abs(f_s) - band, 0.0))
         if c.actor_target == "gradient":
             a_star = u_now + c.actor_step * f_s
-        elif c.actor_deadband and f_s == 0:
+        elif has_band and f_s == 0:
             a_star = u_now
         else:
             a_star = float(self.levels[np.argmax((self.levels - abar2) * f_s)])

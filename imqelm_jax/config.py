@@ -104,6 +104,12 @@ class ProtocolConfig:
     # wheel radius and friction each scaled by a factor uniform in [1 - w, 1 + w]
     # (protocol.test_params); 0: the test trials are on the training robot
     test_randomise: float = 0.0
+    # ... or on the robots listed here (robot only): four factors (body mass, axle-to-CoM
+    # distance, wheel radius, friction; envs.twip.scaled_params) per robot, flat, test trial
+    # j on robot j mod (the number of robots); () the training robot. An acceptance test
+    # at the tolerances a built robot is to meet (say its wheel radius -30 %), which a
+    # controller then has balanced once before it counts as learned (docs/robustness.md)
+    test_robots: tuple[float, ...] = ()
     # perturbations during training trials (robot only; issue 14's "noise and pushes during
     # training"), so that the learner meets the disturbances the robustness test applies
     # (imqelm_jax/robustness.py): Gaussian noise on the observed theta (rad) and theta_dot
@@ -123,7 +129,7 @@ class ProtocolConfig:
 
 
 #: protocol fields that act on the robot's parameters or state: 0 unless env is a robot
-ROBOT_ONLY = ("randomise_params", "test_randomise", "train_noise_theta",
+ROBOT_ONLY = ("randomise_params", "test_randomise", "test_robots", "train_noise_theta",
               "train_noise_theta_dot", "train_push")
 
 
@@ -230,6 +236,17 @@ def validate_protocol(c: ProtocolConfig, prefix: str = "protocol.") -> ProtocolC
     _check_number(p + "randomise_params", c.randomise_params, 0.0, 0.9)
     _check_int(p + "test_trials", c.test_trials, 0, 100)
     _check_number(p + "test_randomise", c.test_randomise, 0.0, 0.9)
+    if not isinstance(c.test_robots, tuple) or len(c.test_robots) % 4:
+        raise ConfigError(f"{p}test_robots must be a tuple of 4 factors (m, L, R, friction) "
+                          f"per robot, got {c.test_robots!r}")
+    for i, f in enumerate(c.test_robots):
+        _check_number(f"{p}test_robots[{i}]", f, 0.1, 10.0)
+    if c.test_robots and not c.test_trials:
+        raise ConfigError(f"{p}test_robots needs {p}test_trials >= 1 (the robots are the "
+                          f"test trials'), got test_trials {c.test_trials}")
+    if c.test_robots and c.test_randomise:
+        raise ConfigError(f"{p}test_robots and {p}test_randomise are two ways to choose a "
+                          f"test trial's robot: set one (test_randomise {c.test_randomise})")
     _check_number(p + "train_noise_theta", c.train_noise_theta, 0.0, 1.0)
     _check_number(p + "train_noise_theta_dot", c.train_noise_theta_dot, 0.0, 10.0)
     _check_number(p + "train_push", c.train_push, 0.0, 10.0)
@@ -481,6 +498,7 @@ def from_dict(d: dict) -> Config:
     # where that is not today's default (the class's ABSENT_AS), else today's default
     stored = {**getattr(cls, "ABSENT_AS", {}), **d["agent"]}
     agent = cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in stored.items()})
-    protocol = ProtocolConfig(**d["protocol"])
+    protocol = ProtocolConfig(**{k: tuple(v) if isinstance(v, list) else v
+                                 for k, v in d["protocol"].items()})
     return Config(env=d["env"], algo=d["algo"], agent=agent, protocol=protocol,
                   env_overrides=tuple(tuple(p) for p in d.get("env_overrides", ())))

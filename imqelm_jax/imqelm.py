@@ -158,6 +158,13 @@ class IMQELMConfig:
     # (0: every F is followed). 0.1, a force level's width, measured in session 14 on 256
     # seeds: median falls 11 -> 9, frozen nominal 98.4 -> 99.8 % (docs/learning.md)
     actor_deadband: float = 0.1
+    # ... plus this many of F(s)'s standard errors, as the evaluation ELM's solve knows
+    # them: se ~ f_scale sqrt(h^T P_FF h), P_FF the F block of its inverse (A^-1 for LSTD,
+    # whose F block is nearly the inverse Gram of the (a - abar) h regressors, since the
+    # next state's regressor has no F part; the residual scale is folded into this
+    # factor). Where the noise has excited s's features little, F there is followed only
+    # if large; where it has, a small F is followed too (0: the fixed band only)
+    actor_deadband_se: float = 0.0
     actor_clip: float = 2.0  # |u*| <= this
     # a fall is valued fall_scale times eq. 2's -1/(1 - gamma) (see observe)
     fall_scale: float = 2.0
@@ -258,6 +265,11 @@ def validate(cfg: IMQELMConfig, prefix: str = "agent.") -> IMQELMConfig:
     _check_number(p + "fall_scale", cfg.fall_scale, 0.0, 1e3)
     _check_number(p + "actor_step", cfg.actor_step, 0.0, 1e3)
     _check_number(p + "actor_deadband", cfg.actor_deadband, 0.0, 10.0)
+    _check_number(p + "actor_deadband_se", cfg.actor_deadband_se, 0.0, 100.0)
+    if cfg.actor_deadband_se and cfg.solver != "recursive":
+        raise ConfigError(f"{p}actor_deadband_se must be 0 with {p}solver "
+                          f"{cfg.solver!r} (the window solve keeps no inverse); "
+                          f"got {cfg.actor_deadband_se!r}")
     _check_number(p + "actor_clip", cfg.actor_clip, 0.0, 1e3, lo_open=True)
     _check_bool(p + "learn", cfg.learn)
     _check_bool(p + "actor_zero_bias", cfg.actor_zero_bias)
@@ -485,23 +497,39 @@ def _forgetting(p, factor, cap, ridge):
     return jnp.where(jnp.trace(p) > cap * p.shape[0] / ridge, 1.0, factor)
 
 
-def _shrunk(f_s, cfg: IMQELMConfig):
-    """F beyond ``actor_deadband`` (a soft threshold; F itself at 0)."""
-    if not cfg.actor_deadband:
+def _has_band(cfg: IMQELMConfig) -> bool:
+    return bool(cfg.actor_deadband or cfg.actor_deadband_se)
+
+
+def f_stderr(p, h_s, cfg: IMQELMConfig):
+    """F(s)'s standard error up to the residual's scale, ``f_scale sqrt(h^T P_FF h)``:
+    ``p`` the evaluation ELM's inverse (2k, 2k), ``h_s`` its features at s (k,)."""
+    k = h_s.shape[-1]
+    p_ff = p[k:, k:]
+    return cfg.f_scale * jnp.sqrt(jnp.maximum(h_s @ (p_ff @ h_s), 0.0))
+
+
+def _shrunk(f_s, cfg: IMQELMConfig, se=None):
+    """F beyond ``actor_deadband`` plus ``actor_deadband_se`` times its standard error
+    ``se`` (a soft threshold; F itself without either)."""
+    if not _has_band(cfg):
         return f_s
-    return jnp.sign(f_s) * jnp.maximum(jnp.abs(f_s) - cfg.actor_deadband, 0.0)
+    band = cfg.actor_deadband
+    if cfg.actor_deadband_se:
+        band = band + cfg.actor_deadband_se * se
+    return jnp.sign(f_s) * jnp.maximum(jnp.abs(f_s) - band, 0.0)
 
 
-def _improved(u_now, f_s, abar, cfg: IMQELMConfig):
+def _improved(u_now, f_s, abar, cfg: IMQELMConfig, se=None):
     """a*(s) (eq. 8) from the action ELM's output ``u_now`` and the evaluation's F there
-    (within ``actor_deadband`` of 0, the action ELM's own output)."""
-    f_s = _shrunk(f_s, cfg)
+    (within the band of :func:`_shrunk` of 0, the action ELM's own output)."""
+    f_s = _shrunk(f_s, cfg, se)
     if cfg.actor_target == "gradient":
         a_star = u_now + cfg.actor_step * f_s
     else:
         levels = _levels(cfg)
         a_star = levels[jnp.argmax((levels - abar) * f_s)]
-        if cfg.actor_deadband:
+        if _has_band(cfg):
             a_star = jnp.where(f_s == 0, u_now, a_star)
     return jnp.clip(a_star, -cfg.actor_clip, cfg.actor_clip)
 
@@ -528,7 +556,8 @@ def _learn(state: IMQELMState, obs, level, r_ex, next_obs, terminal, cfg: IMQELM
     if not cfg.learn:
         # the no-learning controls: observe would drop any update, so none is computed;
         # a*(s) is read off the evaluation ELM as it is
-        a_star = _improved(u_s, _value_force(state.q, obs, abar, cfg)[1], abar, cfg)
+        se = f_stderr(state.q_rls.p, h_s, cfg) if cfg.actor_deadband_se else None
+        a_star = _improved(u_s, _value_force(state.q, obs, abar, cfg)[1], abar, cfg, se)
         return state, (v_next, h, big_r, motivation.td_error(r_ex, v_next, v_prev, cfg.gamma),
                        u_s, a_star)
     c_forget = _forgetting(state.q_rls.p, cfg.critic_forgetting, cfg.critic_trace_cap,
@@ -558,7 +587,8 @@ def _learn(state: IMQELMState, obs, level, r_ex, next_obs, terminal, cfg: IMQELM
     h_a = elm.features(state.actor, _actor_scale(obs, cfg), cfg.activation)
     u_now = jnp.sum(h_a * state.actor.beta[:, 0])
     _, f_s = _value_force(q, obs, abar, cfg)
-    a_star = _improved(u_now, f_s, abar, cfg)
+    se = f_stderr(q_rls.p, h_s, cfg) if cfg.actor_deadband_se else None
+    a_star = _improved(u_now, f_s, abar, cfg, se)
     a_forget = _forgetting(state.actor_rls.p, cfg.actor_forgetting, cfg.actor_trace_cap,
                            cfg.ridge)
     a_rls = elm.rls_update_one(state.actor_rls, h_a, a_star[None], a_forget)

@@ -189,6 +189,14 @@ def test_params(key: chex.PRNGKey, j, cfg: Config, params):
                          cfg.protocol.test_randomise, params)
 
 
+def listed_test_robot(j, cfg: Config, params):
+    """The robot of test trial ``j`` under ``protocol.test_robots``: ``params`` scaled by
+    the listed factors of robot ``j`` mod their number (``envs.twip.scaled_params``)."""
+    f = jnp.asarray(cfg.protocol.test_robots, jnp.float32).reshape(-1, 4)
+    f = f[j % f.shape[0]]
+    return twip.scaled_params(params, m=f[0], L=f[1], R=f[2], friction=f[3])
+
+
 def init_run(key: chex.PRNGKey, cfg: Config, params=None, hyper=None,
              agent_lib=None) -> RunState:
     """Run state before the first step: agent drawn from ``key``, first initial state.
@@ -254,6 +262,9 @@ def _advance(rs: RunState, u: chex.Array, cfg: Config, params, agent_lib):
     if rs.test is not None and p.test_randomise > 0:  # a test trial's own robot
         params = jax.tree.map(lambda a, b: jnp.where(testing, a, b),
                               test_params(rs.key, rs.test.started - 1, cfg, params), params)
+    if rs.test is not None and p.test_robots:  # a test trial on a listed robot
+        params = jax.tree.map(lambda a, b: jnp.where(testing, a, b),
+                              listed_test_robot(rs.test.started - 1, cfg, params), params)
     idx, level = agent_lib.act(rs.agent, obs, u, a_cfg)
     if rs.test is not None:  # a test trial: the frozen controller
         level = jnp.where(testing, agent_lib.act_greedy(rs.agent, obs, a_cfg), level)

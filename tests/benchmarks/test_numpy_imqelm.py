@@ -52,6 +52,8 @@ CONFIGS = {
     # F within the deadband is not followed (its part beyond it is)
     "actor-deadband": {"actor_deadband": 0.05},
     "actor-deadband-greedy": {"actor_deadband": 0.05, "actor_target": "greedy"},
+    "actor-deadband-se": {"actor_deadband": 0.02, "actor_deadband_se": 0.3},
+    "actor-deadband-se-rls": {"actor_deadband_se": 0.3, "critic": "rls"},
 }
 
 

@@ -1,3 +1,4 @@
+import json
 from dataclasses import replace
 
 import pytest
@@ -135,3 +136,24 @@ def test_a_stored_config_without_a_later_field_reads_as_the_code_behaved_then():
     assert C.from_dict(stored).agent.actor_deadband == 0.1
     assert not same_config(old, paper)
     assert same_config(old, replace(paper, agent=replace(paper.agent, actor_deadband=0.0)))
+
+
+def test_listed_test_robots_are_validated_and_round_trip():
+    paper = C.preset("paper")
+    cfg = C.with_overrides(paper, {"protocol.test_robots": "1,1,0.7,1,1,0.7,1,1.3"})
+    assert cfg.protocol.test_robots == (1.0, 1.0, 0.7, 1.0, 1.0, 0.7, 1.0, 1.3)
+    C.validate(cfg)
+    assert C.from_dict(json.loads(json.dumps(C.to_dict(cfg)))) == cfg  # lists back to tuples
+    for text, match in (("1,1,0.7", "4 factors"), ("1,1,0.05,1", r"test_robots\[2\]"),
+                        ("1,1,20,1", r"test_robots\[2\]")):
+        with pytest.raises(C.ConfigError, match=match):
+            C.validate(C.with_overrides(paper, {"protocol.test_robots": text}))
+    with pytest.raises(C.ConfigError, match="test_trials >= 1"):
+        C.validate(C.with_overrides(paper, {"protocol.test_robots": "1,1,0.7,1",
+                                            "protocol.test_trials": "0"}))
+    with pytest.raises(C.ConfigError, match="set one"):
+        C.validate(C.with_overrides(paper, {"protocol.test_robots": "1,1,0.7,1",
+                                            "protocol.test_randomise": "0.3"}))
+    with pytest.raises(C.ConfigError, match="protocol.test_robots must be 0 unless env"):
+        C.validate(C.with_overrides(replace(paper, env="cartpole"),
+                                    {"protocol.test_robots": "1,1,0.7,1"}))

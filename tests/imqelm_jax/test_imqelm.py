@@ -279,7 +279,8 @@ def test_redraw_when_stuck_gives_new_hidden_layers():
                                          ("x_cost", -1.0), ("x_band", 0.0),
                                          ("critic_trace_cap", -1.0), ("keep_after", -1),
                                          ("actor_trace_cap", -0.5),
-                                         ("actor_deadband", -0.1)])
+                                         ("actor_deadband", -0.1),
+                                         ("actor_deadband_se", -1.0)])
 def test_bad_config_names_the_field(field, value):
     with pytest.raises(C.ConfigError, match=f"agent.{field}"):
         imqelm.validate(_cfg(**{field: value}))
@@ -320,6 +321,39 @@ def test_the_deadband_leaves_the_action_elm_alone_where_f_is_small():
                            jnp.asarray(False), jnp.asarray(True),
                            _cfg(mirror=False, actor_deadband=0.0))[0]
     assert not np.allclose(np.asarray(moved.actor.beta), np.asarray(st.actor.beta))
+
+
+def test_the_band_grows_with_f_s_standard_error():
+    """``actor_deadband_se``: the band is d + c f_scale sqrt(h^T P_FF h), P_FF the F block
+    of the evaluation ELM's inverse; it is refused with the window solver."""
+    cfg = _cfg(actor_deadband=0.05, actor_deadband_se=2.0, f_scale=1.5)
+    k = cfg.n_hidden + 1
+    rng = np.random.default_rng(0)
+    m = rng.normal(size=(2 * k, 2 * k))
+    p = jnp.asarray(m @ m.T / (2 * k), jnp.float32)
+    h = jnp.asarray(rng.uniform(-1, 1, k), jnp.float32)
+    want = 1.5 * np.sqrt(np.asarray(h) @ np.asarray(p)[k:, k:] @ np.asarray(h))
+    se = imqelm.f_stderr(p, h, cfg)
+    assert float(se) == pytest.approx(want, rel=1e-5)
+    band = 0.05 + 2.0 * want
+    u, abar = jnp.float32(0.2), jnp.float32(0.2)
+    assert float(imqelm._improved(u, jnp.float32(0.9 * band), abar, cfg, se)) == pytest.approx(0.2)
+    got = float(imqelm._improved(u, jnp.float32(band + 0.1), abar, cfg, se))
+    assert got == pytest.approx(0.3, abs=1e-5)
+    with pytest.raises(C.ConfigError, match="agent.actor_deadband_se"):
+        imqelm.validate(_cfg(actor_deadband_se=1.0, solver="window"))
+
+
+def test_a_fresh_evaluation_elm_s_f_is_not_followed_under_a_wide_se_band():
+    # at the prior (P = I / ridge) the standard error is large: with a wide se band the
+    # action ELM's target is its own output, as with a wide fixed band
+    cfg = _cfg(actor_deadband=0.0, actor_deadband_se=100.0, mirror=False)
+    st = imqelm.init(jax.random.PRNGKey(0), cfg)
+    obs = jnp.array([0.01, -0.1, 0.05, 0.02], jnp.float32)
+    new, _, _ = imqelm.observe(st, obs, jnp.asarray(12), jnp.float32(-1.0), obs * 1.1,
+                               jnp.asarray(False), jnp.asarray(True), cfg)
+    assert float(imqelm.actor_output(new.actor, obs, cfg)) == pytest.approx(
+        float(imqelm.actor_output(st.actor, obs, cfg)), abs=1e-6)
 
 
 def test_mirror_needs_symmetric_levels():

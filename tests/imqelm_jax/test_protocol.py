@@ -138,12 +138,13 @@ def test_precompiled_size_is_the_one_compile_for_returns(small_cfg):
     assert runner.pending == {}
 
 
-def _paper_small(test_trials, test_randomise=0.0):
+def _paper_small(test_trials, test_randomise=0.0, test_robots=()):
     cfg = C.preset("paper")
     return replace(cfg, protocol=replace(cfg.protocol, success_steps=300, max_failures=40,
                                          chunk_steps=256, trace_steps=64, max_steps=60_000,
                                          test_trials=test_trials,
-                                         test_randomise=test_randomise))
+                                         test_randomise=test_randomise,
+                                         test_robots=test_robots))
 
 
 def test_success_test_off_leaves_the_run_state_as_it_was():
@@ -151,13 +152,16 @@ def test_success_test_off_leaves_the_run_state_as_it_was():
     assert runner.init(_keys([0])).test is None  # no leaves: checkpoints unchanged
 
 
-@pytest.mark.parametrize("test_randomise", [0.0, 0.9])
+@pytest.mark.parametrize("test_randomise,test_robots",
+                         [(0.0, ()), (0.9, ()), (0.0, (1.0, 1.0, 0.7, 1.0, 1.0, 0.7, 1.0, 1.3))],
+                         ids=["training-robot", "randomised", "listed"])
 def test_success_test_trains_as_without_it_until_the_first_pass_then_tests_frozen(
-        test_randomise):
+        test_randomise, test_robots):
     idx = list(range(12))
     plain, _ = _run(_paper_small(0), idx)
-    # 0.9: each test trial on a robot of its own, some far from the training robot
-    cfg = _paper_small(2, test_randomise=test_randomise)
+    # 0.9: each test trial on a robot of its own, some far from the training robot;
+    # listed: test trial j on robot j mod 2 of the list (R -30 %; L -30 % and friction +30 %)
+    cfg = _paper_small(2, test_randomise=test_randomise, test_robots=test_robots)
     tested, st = _run(cfg, idx)
     p = cfg.protocol
     assert plain["success"].any() and tested["success"].any()
@@ -170,7 +174,7 @@ def test_success_test_trains_as_without_it_until_the_first_pass_then_tests_froze
     falls_in_test = []
     for i in range(len(idx)):
         f0 = plain["failures"][i]
-        if plain["success"][i] and test_randomise == 0:
+        if plain["success"][i] and test_randomise == 0 and not test_robots:
             # the same trials up to the first training trial that lasts success_steps
             # (with test robots, the robot's parameters are values the step computes, not
             # constants XLA folds in: the same run in law, not to the last bit)
@@ -198,6 +202,12 @@ def test_success_test_trains_as_without_it_until_the_first_pass_then_tests_froze
             if test_randomise:
                 robot = P.test_params(key, j, cfg, params)
                 assert float(robot.L) != float(params.L)
+            if test_robots:
+                robot = P.listed_test_robot(j, cfg, params)
+                want = twip.scaled_params(params, *test_robots[4 * (j % 2):4 * (j % 2) + 4])
+                assert float(robot.R) == pytest.approx(float(want.R))
+                assert float(robot.L) == pytest.approx(float(want.L))
+                assert float(robot.f_w) == pytest.approx(float(want.f_w))
             assert not bool(frozen(agent, s0, robot).fell)
     assert max(falls_in_test) > 0  # some frozen controller failed a test and trained on
 
