@@ -395,6 +395,26 @@ def _realistic() -> Config:
 #: (``test_trials``): a success is a controller that balances a trial it did not learn in
 _TESTED = ProtocolConfig(test_trials=1)
 
+#: the tolerance corners of the robustness table that the paper preset's controllers
+#: balanced least often (docs/robustness.md): the robot itself, then the wheel radius -30
+#: %, the axle-to-CoM distance -30 %, the friction +30 % (m, L, R, friction factors)
+ACCEPTANCE_ROBOTS = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.7, 1.0, 1.0, 0.7, 1.0, 1.0,
+                     1.0, 1.0, 1.0, 1.3)
+
+
+def _robust() -> Config:
+    """The paper's learner, accepted as a controller only after, frozen, it balances a
+    15000-step test trial on the robot and on each of three robots at the tolerances
+    (``protocol.test_robots`` = :data:`ACCEPTANCE_ROBOTS`, ``test_trials`` 4): a test
+    trial that falls is a fall of the run and training resumes, as with the paper
+    preset's one test. The learner is the paper preset's (it trains on the nominal robot
+    only); what changes is which of its controllers count as learned (issue 14; measured
+    in docs/robustness.md)."""
+    from imqelm_jax import imqelm
+
+    return Config(algo="im-q-elm", agent=imqelm.IMQELMConfig(),
+                  protocol=ProtocolConfig(test_trials=4, test_robots=ACCEPTANCE_ROBOTS))
+
 
 #: name -> a function building the preset (the algorithms' configs live in modules that
 #: import this one, so presets are built on demand)
@@ -402,6 +422,7 @@ PRESETS: dict[str, Any] = {
     "paper": _paper,
     "grad-ac": _grad_ac,
     "realistic": _realistic,
+    "robust": _robust,
     # the discrete-action Q reading in the paper's structure: 8 hidden units, gamma 0.86,
     # kappa 0.92, T = 0.01 s, r of §4.1 (AgentConfig's defaults)
     "q-reading": Config,
@@ -411,7 +432,8 @@ PRESETS: dict[str, Any] = {
 def preset(name: str) -> Config:
     """The named preset (``paper``: the headline, the closed-form IM-Q-ELM; ``grad-ac``:
     the gradient actor-critic reading; ``q-reading``: the discrete-action Q reading;
-    ``realistic``: the paper's learner on the realistic robot ``nxtway``)."""
+    ``realistic``: the paper's learner on the realistic robot ``nxtway``; ``robust``: the
+    paper's learner with an acceptance test at the robot's tolerances)."""
     _check_choice("preset", name, tuple(PRESETS))
     return PRESETS[name]()
 

@@ -173,6 +173,25 @@ def test_realistic_preset_runs_on_the_built_robot(tmp_path, capsys):
     assert '"env": "twip"' in capsys.readouterr().out
 
 
+def test_robust_preset_tests_on_the_listed_robots_and_resumes(tmp_path, capsys):
+    """``--preset robust``: the test robots are stored in results.json (lists in JSON) and
+    a resume accepts the stored config as the same."""
+    tiny = ["--seeds", "2", "--set", "protocol.max_failures=3", "--set",
+            "protocol.success_steps=100", "--set", "protocol.chunk_steps=128", "--quiet",
+            "--no-figures", "--no-frozen-eval", "--algos", "im-q-elm"]
+    out = tmp_path / "robust"
+    assert sweep.main(["--preset", "robust", "--out", str(out)] + tiny) == 0
+    doc = json.loads((out / "results.json").read_text())
+    proto = doc["configs"]["im-q-elm"]["protocol"]
+    assert proto["test_trials"] == 4 and len(proto["test_robots"]) == 16
+    capsys.readouterr()
+    assert sweep.main(["--resume", str(out), "--preset", "robust"] + tiny) == 0
+    assert "other options" not in capsys.readouterr().err
+    # ... and refuses the paper preset's protocol
+    assert sweep.main(["--resume", str(out)] + tiny) == 2
+    assert "other options" in capsys.readouterr().err
+
+
 def test_frozen_eval_settle_times_falls_and_median_controller(monkeypatch):
     """frozen_eval on hand-made controllers (LQR gains as the 'agent states'): settle times
     match the rollouts', a controller that falls is counted as not settled (no number),

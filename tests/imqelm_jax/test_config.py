@@ -157,3 +157,16 @@ def test_listed_test_robots_are_validated_and_round_trip():
     with pytest.raises(C.ConfigError, match="protocol.test_robots must be 0 unless env"):
         C.validate(C.with_overrides(replace(paper, env="cartpole"),
                                     {"protocol.test_robots": "1,1,0.7,1"}))
+
+
+def test_robust_preset_is_the_paper_learner_with_an_acceptance_test():
+    robust, paper = C.validate(C.preset("robust")), C.preset("paper")
+    assert (robust.algo, robust.env, robust.agent) == (paper.algo, paper.env, paper.agent)
+    assert robust.protocol.test_trials == 4
+    robots = [robust.protocol.test_robots[i:i + 4] for i in range(0, 16, 4)]
+    # the robot itself, then R -30 %, L -30 %, friction +30 % (m, L, R, friction)
+    assert robots == [(1, 1, 1, 1), (1, 1, 0.7, 1), (1, 0.7, 1, 1), (1, 1, 1, 1.3)]
+    assert replace(robust.protocol, test_trials=1, test_robots=()) == paper.protocol
+    # its ablation and its control are tested the same way
+    for algo in ("q-elm", "random-search", "im-elm-ac-grad"):
+        assert C.for_algo(robust, algo).protocol == robust.protocol
