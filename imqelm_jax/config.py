@@ -128,6 +128,9 @@ class ProtocolConfig:
         return bool(self.train_noise_theta or self.train_noise_theta_dot or self.train_push)
 
 
+#: the most robots ``protocol.test_robots`` may list
+MAX_TEST_ROBOTS = 16
+
 #: protocol fields that act on the robot's parameters or state: 0 unless env is a robot
 ROBOT_ONLY = ("randomise_params", "test_randomise", "test_robots", "train_noise_theta",
               "train_noise_theta_dot", "train_push")
@@ -236,9 +239,11 @@ def validate_protocol(c: ProtocolConfig, prefix: str = "protocol.") -> ProtocolC
     _check_number(p + "randomise_params", c.randomise_params, 0.0, 0.9)
     _check_int(p + "test_trials", c.test_trials, 0, 100)
     _check_number(p + "test_randomise", c.test_randomise, 0.0, 0.9)
-    if not isinstance(c.test_robots, tuple) or len(c.test_robots) % 4:
+    if (not isinstance(c.test_robots, tuple) or len(c.test_robots) % 4
+            or len(c.test_robots) > 4 * MAX_TEST_ROBOTS):
         raise ConfigError(f"{p}test_robots must be a tuple of 4 factors (m, L, R, friction) "
-                          f"per robot, got {c.test_robots!r}")
+                          f"per robot, at most {MAX_TEST_ROBOTS} robots, got "
+                          f"{c.test_robots!r}")
     for i, f in enumerate(c.test_robots):
         _check_number(f"{p}test_robots[{i}]", f, 0.1, 10.0)
     if c.test_robots and not c.test_trials:

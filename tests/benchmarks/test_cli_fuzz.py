@@ -157,8 +157,9 @@ BAD_TUPLE = st.one_of(
     GARBAGE)
 
 
-#: tuple fields whose empty value is valid (actor_obs_scale: () means obs_scale)
-EMPTY_ALLOWED = ("actor_obs_scale",)
+#: tuple fields whose empty value is valid (actor_obs_scale: () means obs_scale;
+#: test_robots: () means the training robot)
+EMPTY_ALLOWED = ("actor_obs_scale", "test_robots")
 
 
 def _bad_value(key: str, default):

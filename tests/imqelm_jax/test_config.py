@@ -144,7 +144,8 @@ def test_listed_test_robots_are_validated_and_round_trip():
     assert cfg.protocol.test_robots == (1.0, 1.0, 0.7, 1.0, 1.0, 0.7, 1.0, 1.3)
     C.validate(cfg)
     assert C.from_dict(json.loads(json.dumps(C.to_dict(cfg)))) == cfg  # lists back to tuples
-    for text, match in (("1,1,0.7", "4 factors"), ("1,1,0.05,1", r"test_robots\[2\]"),
+    for text, match in (("1,1,0.7", "4 factors"), (",".join(["1"] * 68), "at most 16"),
+                        ("1,1,0.05,1", r"test_robots\[2\]"),
                         ("1,1,20,1", r"test_robots\[2\]")):
         with pytest.raises(C.ConfigError, match=match):
             C.validate(C.with_overrides(paper, {"protocol.test_robots": text}))
