@@ -386,13 +386,15 @@ def _realistic() -> Config:
     (``commit_after``: 256 seeds: 100 % after a median of 19.5 falls against 98.4 % after
     28.5, frozen nominal 94.1 % against 90.9 %; docs/realistic.md). No deadband on F: the
     paper preset's 0.1 is four of this preset's levels wide, and cost falls here (256 seeds:
-    median 22 against 19.5, session 14)."""
+    median 22 against 19.5, session 14); and the noise floor it was measured with, 0.1
+    (the paper preset's 0.3 since session 15 is more than this preset's force range)."""
     from imqelm_jax import imqelm
 
     levels = tuple(round(0.025 * i, 3) for i in range(-10, 11))
     return Config(algo="im-q-elm", env="nxtway",
                   agent=imqelm.IMQELMConfig(force_levels=levels, keep_after=1000,
-                                            commit_after=1000, actor_deadband=0.0),
+                                            commit_after=1000, actor_deadband=0.0,
+                                            min_noise=0.1),
                   protocol=_TESTED)
 
 

@@ -122,7 +122,11 @@ class IMQELMConfig:
     behaviour: str = "actor"  # fixed: the action ELM acts (kept for the export)
     actor_noise: float = 0.5  # std of Gaussian noise on u(s) while learning, at the start
     noise_decay: float = 0.97  # multiplies the noise std after each fall
-    min_noise: float = 0.1
+    # the noise's floor, in the same units (fractions of the force limit; 0.3 is three
+    # levels of the default 21). F is fitted from this noise alone: at a floor of 0.1 its
+    # estimate stayed so noisy that learning within a draw rarely took (one draw per run,
+    # 256 seeds: 47.7 % of runs balance at 0.3, 35.2 % at 0.1; session 15, docs/learning.md)
+    min_noise: float = 0.3
     # the noise is redrawn every noise_hold steps (1: every step): held, a force
     # perturbation moves the state further than one step's, which the fit can see
     noise_hold: int = 1

@@ -99,8 +99,10 @@ def test_realistic_preset_is_the_paper_learner_on_the_built_robot():
     assert real.agent.commit_after == 1000 and paper.agent.commit_after == 0
     # ... and no deadband on F (the paper preset's 0.1 is four of its levels wide)
     assert real.agent.actor_deadband == 0.0 and paper.agent.actor_deadband == 0.1
+    # ... and the noise floor of before session 15 (0.3 is more than its force range)
+    assert real.agent.min_noise == 0.1 and paper.agent.min_noise == 0.3
     assert replace(real.agent, force_levels=paper.agent.force_levels, keep_after=0,
-                   commit_after=0, actor_deadband=0.1) == paper.agent
+                   commit_after=0, actor_deadband=0.1, min_noise=0.3) == paper.agent
     # its ablation and its control keep the robot, the action set and the re-draw rule
     for algo in ("q-elm", "random-search"):
         cfg = C.for_algo(real, algo)
