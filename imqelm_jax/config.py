@@ -403,8 +403,8 @@ def _realistic() -> Config:
 _TESTED = ProtocolConfig(test_trials=1)
 
 #: the tolerance corners of the robustness table that the paper preset's controllers
-#: balanced least often (docs/robustness.md): the robot itself, then the wheel radius -30
-#: %, the axle-to-CoM distance -30 %, the friction +30 % (m, L, R, friction factors)
+#: balanced least often (docs/robustness.md): the robot itself, then the wheel radius
+#: -30 %, the axle-to-CoM distance -30 %, the friction +30 % (m, L, R, friction factors)
 ACCEPTANCE_ROBOTS = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.7, 1.0, 1.0, 0.7, 1.0, 1.0,
                      1.0, 1.0, 1.0, 1.3)
 
