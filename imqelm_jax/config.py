@@ -502,6 +502,11 @@ RENAMED = {"im-q-elm": "im-q-discrete", "q-elm": "q-discrete", "im-elm-ac": "im-
            "elm-ac": "elm-ac-grad"}
 
 
+def _tuples(fields_: dict) -> dict:
+    """A stored config's fields with JSON's lists back as the tuples the config holds."""
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in fields_.items()}
+
+
 def from_dict(d: dict) -> Config:
     """The config ``to_dict`` wrote. Raises ConfigError, naming the new name, for a config
     of a learner that has since been renamed (:data:`RENAMED`)."""
@@ -526,8 +531,7 @@ def from_dict(d: dict) -> Config:
     # a field the stored config lacks takes the value the code had before the field existed
     # where that is not today's default (the class's ABSENT_AS), else today's default
     stored = {**getattr(cls, "ABSENT_AS", {}), **d["agent"]}
-    agent = cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in stored.items()})
-    protocol = ProtocolConfig(**{k: tuple(v) if isinstance(v, list) else v
-                                 for k, v in d["protocol"].items()})
+    agent = cls(**_tuples(stored))
+    protocol = ProtocolConfig(**_tuples(d["protocol"]))
     return Config(env=d["env"], algo=d["algo"], agent=agent, protocol=protocol,
                   env_overrides=tuple(tuple(p) for p in d.get("env_overrides", ())))

@@ -197,6 +197,18 @@ def listed_test_robot(j, cfg: Config, params):
     return twip.scaled_params(params, m=f[0], L=f[1], R=f[2], friction=f[3])
 
 
+def test_robot(key: chex.PRNGKey, j, cfg: Config, params):
+    """The robot of test trial ``j`` where the protocol gives test trials one of their own
+    (``test_randomise`` > 0: :func:`test_params`; ``test_robots``:
+    :func:`listed_test_robot`; validation allows one of the two), else None (the training
+    robot)."""
+    if cfg.protocol.test_randomise > 0:
+        return test_params(key, j, cfg, params)
+    if cfg.protocol.test_robots:
+        return listed_test_robot(j, cfg, params)
+    return None
+
+
 def init_run(key: chex.PRNGKey, cfg: Config, params=None, hyper=None,
              agent_lib=None) -> RunState:
     """Run state before the first step: agent drawn from ``key``, first initial state.
@@ -259,12 +271,9 @@ def _advance(rs: RunState, u: chex.Array, cfg: Config, params, agent_lib):
     active = ~rs.done
     obs = rs.obs
     testing = jnp.zeros((), bool) if rs.test is None else rs.test.on
-    if rs.test is not None and p.test_randomise > 0:  # a test trial's own robot
-        params = jax.tree.map(lambda a, b: jnp.where(testing, a, b),
-                              test_params(rs.key, rs.test.started - 1, cfg, params), params)
-    if rs.test is not None and p.test_robots:  # a test trial on a listed robot
-        params = jax.tree.map(lambda a, b: jnp.where(testing, a, b),
-                              listed_test_robot(rs.test.started - 1, cfg, params), params)
+    robot = None if rs.test is None else test_robot(rs.key, rs.test.started - 1, cfg, params)
+    if robot is not None:  # a test trial's own robot
+        params = jax.tree.map(lambda a, b: jnp.where(testing, a, b), robot, params)
     idx, level = agent_lib.act(rs.agent, obs, u, a_cfg)
     if rs.test is not None:  # a test trial: the frozen controller
         level = jnp.where(testing, agent_lib.act_greedy(rs.agent, obs, a_cfg), level)
