@@ -274,6 +274,10 @@ def _advance(rs: RunState, u: chex.Array, cfg: Config, params, agent_lib):
     robot = None if rs.test is None else test_robot(rs.key, rs.test.started - 1, cfg, params)
     if robot is not None:  # a test trial's own robot
         params = jax.tree.map(lambda a, b: jnp.where(testing, a, b), robot, params)
+        # the step's robot as opaque values: without the barrier XLA simplified the env
+        # step through this select differently in the sharded program and the 1-device
+        # one, and runs parted by device count (tests/imqelm_jax/test_sharding.py)
+        params = jax.lax.optimization_barrier(params)
     idx, level = agent_lib.act(rs.agent, obs, u, a_cfg)
     if rs.test is not None:  # a test trial: the frozen controller
         level = jnp.where(testing, agent_lib.act_greedy(rs.agent, obs, a_cfg), level)

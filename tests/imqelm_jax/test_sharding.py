@@ -149,3 +149,55 @@ def test_every_learner_traces_sharded_over_2_devices():
     assert proc.returncode == 0, proc.stderr[-4000:]
     assert [x.split()[1] for x in proc.stdout.splitlines()
             if x.startswith("LOWERED")] == algos
+
+
+TEST_ROBOT_SCRIPT = textwrap.dedent("""
+    import json, sys
+    import jax, jax.numpy as jnp, numpy as np
+    from imqelm_jax import config as C, protocol as P
+
+    assert jax.device_count() == 2, jax.devices()
+    keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(0), i))(jnp.arange(16))
+    out = {}
+    for name, d in json.loads(sys.argv[1]).items():
+        cfg = C.from_dict(d)
+        for devices in (1, 2):
+            st = P.run_batch(P.make_runner(cfg, devices=devices), keys)
+            out[f"{name}/{devices}"] = {
+                "failures": np.asarray(st.failures).tolist(),
+                "trial_lengths": np.asarray(st.trial_lengths).tolist(),
+                "test_falls": np.asarray(st.test.falls).tolist(),
+                "beta": np.asarray(st.agent.q.beta).view(np.uint32).tolist()}
+    print("RESULT" + json.dumps(out))
+""")
+
+
+def test_test_trials_on_their_own_robots_match_across_device_counts():
+    """A test trial's robot is selected at every step (the training robot's parameters,
+    or the test robot's): sharded over 2 devices, the runs are the 1-device runs bit for
+    bit, for listed test robots (the robust preset's form) and randomised ones. Without
+    the optimisation barrier in ``protocol._advance`` the two programs rounded the env
+    step differently from the third training trial on (session 16)."""
+    base = C.for_algo(C.preset("paper"), "im-q-elm")
+    small = dict(success_steps=300, max_failures=40, chunk_steps=256, trace_steps=64,
+                 max_steps=12_000, test_trials=3)
+    cfgs = {
+        "listed": replace(base, protocol=replace(
+            base.protocol, test_robots=C.ACCEPTANCE_ROBOTS, **small)),
+        "randomised": replace(base, protocol=replace(
+            base.protocol, test_randomise=0.3, **small)),
+    }
+    env = dict(os.environ, JAX_NUM_CPU_DEVICES="2", JAX_PLATFORMS="cpu",
+               XLA_FLAGS=(os.environ.get("XLA_FLAGS", "")
+                          + " --xla_force_host_platform_device_count=2").strip())
+    arg = json.dumps({k: C.to_dict(v) for k, v in cfgs.items()})
+    proc = subprocess.run([sys.executable, "-c", TEST_ROBOT_SCRIPT, arg], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    out = json.loads([x for x in proc.stdout.splitlines() if x.startswith("RESULT")][-1][6:])
+    for name in cfgs:
+        one, two = out[f"{name}/1"], out[f"{name}/2"]
+        assert sum(one["test_falls"]) > 0, name  # the test robots were driven
+        for k in one:
+            np.testing.assert_array_equal(np.asarray(one[k]), np.asarray(two[k]),
+                                          err_msg=f"{name}: {k}")
