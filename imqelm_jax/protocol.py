@@ -29,7 +29,6 @@ import numpy as np
 import envs
 from envs import twip
 from imqelm_jax import algorithms, fast_prng
-from imqelm_jax.agent import StepInfo
 from imqelm_jax.config import Config, validate
 
 # every draw of the learning loop fused into one kernel instead of a loop of five
@@ -259,26 +258,17 @@ def _where_index(write, index, size: int):
     return jnp.where(write, index, size).astype(jnp.int32)
 
 
-def _advance(rs: RunState, u: chex.Array, cfg: Config, params, agent_lib,
-             frozen: bool = False):
+def _advance(rs: RunState, u: chex.Array, cfg: Config, params, agent_lib):
     """One agent-environment step of one run (§3.3 steps 2 to 7), masked when done, up to
     what a fall asks for: returns the transition record, the new run state (after a fall
     still at the fallen robot's state, the agent's trial ended) and the two masks
     ``(reset, redraw)``: this run fell (a new initial state is due), and its agent is to
     be re-drawn (always false unless the algorithm splits its on_failure,
     :func:`_split_failure`). :func:`_step` (one run) and :func:`_chunk` (the batch) finish
-    the step.
-
-    ``frozen``: the step of a test trial only (the frozen program of :func:`make_runner`):
-    the controller's greedy force, no exploration and no learning update, so that a test
-    step costs about what the robot's does. The run is masked unless it is in a test
-    trial (it waits, after a test trial fell, for the learning program). A test trial's
-    step computes the same values either way: the learning program drops its update."""
+    the step."""
     env = envs.make(cfg.env)
     a_cfg, p = cfg.agent, cfg.protocol
     active = ~rs.done
-    if frozen:
-        active = active & rs.test.on
     obs = rs.obs
     testing = jnp.zeros((), bool) if rs.test is None else rs.test.on
     robot = None if rs.test is None else test_robot(rs.key, rs.test.started - 1, cfg, params)
@@ -288,12 +278,9 @@ def _advance(rs: RunState, u: chex.Array, cfg: Config, params, agent_lib,
         # step through this select differently in the sharded program and the 1-device
         # one, and runs parted by device count (tests/imqelm_jax/test_sharding.py)
         params = jax.lax.optimization_barrier(params)
-    if frozen:
-        idx, level = None, agent_lib.act_greedy(rs.agent, obs, a_cfg)
-    else:
-        idx, level = agent_lib.act(rs.agent, obs, u, a_cfg)
-        if rs.test is not None:  # a test trial: the frozen controller
-            level = jnp.where(testing, agent_lib.act_greedy(rs.agent, obs, a_cfg), level)
+    idx, level = agent_lib.act(rs.agent, obs, u, a_cfg)
+    if rs.test is not None:  # a test trial: the frozen controller
+        level = jnp.where(testing, agent_lib.act_greedy(rs.agent, obs, a_cfg), level)
     force = level_to_force(level, params)
     # a fresh key a step for the sensors' noise (envs.twip.measure); ideal sensors ignore it,
     # and the unused draw is compiled away
@@ -311,12 +298,8 @@ def _advance(rs: RunState, u: chex.Array, cfg: Config, params, agent_lib,
         noise = jnp.stack([p.train_noise_theta * z[0], p.train_noise_theta_dot * z[1]])
         noise = jnp.where(testing, 0.0, noise)
         seen_obs = next_obs.at[:2].add(noise.astype(next_obs.dtype))
-    if frozen:  # what observe gives a test step: the agent as it is; no record
-        zero = jnp.zeros((), jnp.float32)
-        agent, si, record = rs.agent, StepInfo(zero, zero, zero, zero, zero), None
-    else:
-        agent, si, record = agent_lib.observe(rs.agent, obs, idx, r_ex, seen_obs, fell,
-                                              active & ~testing, a_cfg)
+    agent, si, record = agent_lib.observe(rs.agent, obs, idx, r_ex, seen_obs, fell,
+                                          active & ~testing, a_cfg)
 
     trial_t = rs.trial_t + 1
     violated = jnp.abs(next_obs[0]) >= p.settle_band
@@ -471,16 +454,15 @@ def _where_rows(mask: chex.Array, fn, tree, args=()):
     return tree
 
 
-def batch_step(cfg: Config, prm, prm_axis, agent_lib, frozen: bool = False):
+def batch_step(cfg: Config, prm, prm_axis, agent_lib):
     """One step of a batch of runs: ``one(rs, u) -> (rs, records)``, ``rs`` batched on axis
     0 and ``u`` (B,). ``prm``: the env params, unbatched (``prm_axis`` None) or one per run
     (``prm_axis`` 0). :func:`_advance` vmapped over the runs; then the runs that fell get
     their new initial state, and the runs whose agent stalled their re-draw, each computed
-    for those runs only (:func:`_where_rows`). ``frozen``: test trials' steps only
-    (:func:`_advance`)."""
+    for those runs only (:func:`_where_rows`)."""
     run_cfg = lambda r: _run_cfg(cfg, r.hyper)  # noqa: E731  this run's traced values
     split = _split_failure(agent_lib)
-    advance = jax.vmap(lambda r, u, pr: _advance(r, u, run_cfg(r), pr, agent_lib, frozen),
+    advance = jax.vmap(lambda r, u, pr: _advance(r, u, run_cfg(r), pr, agent_lib),
                        in_axes=(0, 0, prm_axis))
 
     def reset_one(r, pr):
@@ -511,7 +493,7 @@ def batch_step(cfg: Config, prm, prm_axis, agent_lib, frozen: bool = False):
 
 
 def _chunk(rs: RunState, chunk_index: chex.Array, cfg: Config, params,
-           agent_lib, mode: str = "lockstep") -> RunState:
+           agent_lib) -> RunState:
     """Advances a batch of runs (``rs`` batched on axis 0) by ``chunk_steps`` steps: blocks
     of ``solve_every`` steps, each followed by the closed-form solve. Random numbers are
     drawn once per chunk, as a block, from ``fold_in(key, 2, chunk_index)``: one
@@ -521,52 +503,25 @@ def _chunk(rs: RunState, chunk_index: chex.Array, cfg: Config, params,
     new initial state, and the runs whose agent stalled their re-draw, each computed for
     those runs only (:func:`_where_rows`): the batch-level part of the step, the one
     place where runs meet (they never exchange values, so run i's result is the same in
-    any batch).
-
-    ``mode``: ``"lockstep"``, every run at step ``chunk_index * chunk_steps`` (as
-    :func:`run_batch` runs them unless test trials run apart); ``"own_t"``, each run's
-    draws taken at its own step count instead (the blocks of its own chunk and the next,
-    from its own offset in them: the same numbers as lockstep where the run is at the
-    chunk's start), so that a run that waited part of a chunk out goes on as if it had
-    not; ``"frozen"``, the test trials' program (:func:`_advance`'s ``frozen``: no draws,
-    no block solve)."""
+    any batch)."""
     p, a_cfg = cfg.protocol, cfg.agent
     n_solves = p.chunk_steps // a_cfg.solve_every
     run_cfg = lambda r: _run_cfg(cfg, r.hyper)  # noqa: E731  this run's traced values
 
-    def block_draws(key, c):
-        ck = _stream_key(key, 2, c)
+    def draws(key):
+        ck = _stream_key(key, 2, chunk_index)
         us = jax.random.uniform(jax.random.fold_in(ck, 0), (n_solves, a_cfg.solve_every))
         return us, jax.random.split(jax.random.fold_in(ck, 1), n_solves)
 
-    def draws(key):
-        return block_draws(key, chunk_index)
-
-    def own_draws(key, t):
-        c, off = t // p.chunk_steps, t % p.chunk_steps
-        (u0, sk), (u1, _) = block_draws(key, c), block_draws(key, c + 1)
-        us = jax.lax.dynamic_slice(jnp.concatenate([u0.reshape(-1), u1.reshape(-1)]),
-                                   (off,), (p.chunk_steps,))
-        return us.reshape(n_solves, a_cfg.solve_every), sk
-
+    uniforms, solve_keys = jax.vmap(draws)(rs.key)  # (B, n_solves, solve_every), (B, n_solves)
+    uniforms = jnp.moveaxis(uniforms, 0, -1)  # (n_solves, solve_every, B)
+    solve_keys = jnp.swapaxes(solve_keys, 0, 1)
     # the run's own robot, once per chunk (the nominal one, unbatched, unless randomised)
     if p.randomise_params == 0:
         prm, prm_axis = params, None
     else:
         prm = jax.vmap(lambda r: run_params(r.key, run_cfg(r), params))(rs)
         prm_axis = 0
-    if mode == "frozen":
-        one = batch_step(cfg, prm, prm_axis, agent_lib, frozen=True)
-        u = jnp.zeros(rs.done.shape, jnp.float32)  # unused: the greedy force
-        rs, _ = jax.lax.scan(lambda r, _: (one(r, u)[0], None), rs, None,
-                             length=p.chunk_steps)
-        return rs
-    if mode == "own_t":
-        uniforms, solve_keys = jax.vmap(own_draws)(rs.key, rs.t)
-    else:
-        uniforms, solve_keys = jax.vmap(draws)(rs.key)  # (B, n_solves, solve_every), (B, n_solves)
-    uniforms = jnp.moveaxis(uniforms, 0, -1)  # (n_solves, solve_every, B)
-    solve_keys = jnp.swapaxes(solve_keys, 0, 1)
 
     # an online learner (every update inside observe) has neither a buffer to store
     # nor a block solve
@@ -619,17 +574,6 @@ class Runner(NamedTuple):
 
     #: batch size -> a compile started in the background (:meth:`precompile`)
     pending: dict | None = None
-    #: the test trials' program (:func:`splits_tests`), a Runner of its own (its ``init``
-    #: None), or None: test trials run in the learning program
-    frozen: Any = None
-
-    def is_ready(self, b: int) -> bool:
-        """Whether the chunk for a batch of ``b`` runs (padded) is compiled, or its
-        background compile has finished: :func:`run_batch` uses a size only then, so that
-        no batch waits for a compile while another size could run."""
-        b = self.padded_size(b)
-        fut = None if self.pending is None else self.pending.get(b)
-        return b in self.compiled or (fut is not None and fut.done())
 
     def _spec(self, state: RunState, b: int):
         return jax.tree.map(
@@ -705,41 +649,8 @@ def _devices(devices) -> list:
 PAD_MULTIPLE = 8
 
 
-def splits_tests(cfg: Config, agent_lib=None) -> bool:
-    """Whether :func:`run_batch` may run this config's test trials in a program of their
-    own (:func:`_advance`'s ``frozen``), apart from the runs that learn: the protocol has
-    test trials; the algorithm does nothing at a block's end or a chunk's start (no replay
-    to store, no block solve, no ``begin_chunk``: the module's ``blockwise(cfg)`` is false),
-    so that a run's steps depend on its own step count alone and it may wait out part of a
-    chunk; and no test step falls in the training trace (``trace_steps`` <=
-    ``success_steps``: the trace's diagnostics come from the learning update)."""
-    agent_lib = algorithms.get(cfg.algo).module if agent_lib is None else agent_lib
-    blockwise = getattr(agent_lib, "blockwise", None)
-    p = cfg.protocol
-    return (p.test_trials > 0 and p.trace_steps <= p.success_steps
-            and blockwise is not None and not blockwise(cfg.agent)
-            and not hasattr(agent_lib, "begin_chunk"))
-
-
-def _jit_chunk(body, devs):
-    """``body(state, chunk_index)`` jitted, its state donated: on one device as it is, on
-    several under ``shard_map`` (returns the chunk and its sharding, None on one)."""
-    if len(devs) == 1:
-        return jax.jit(body, donate_argnums=0), None
-    mesh = jax.make_mesh((len(devs),), ("seeds",), devices=devs,
-                         axis_types=(jax.sharding.AxisType.Auto,))
-    seeds = jax.sharding.PartitionSpec("seeds")
-    sharding = jax.sharding.NamedSharding(mesh, seeds)
-    # shard_map, not a partitioned jit: each device runs its own vmapped while loops over
-    # its own runs. Partitioned by GSPMD, every loop's predicate (any run still going) is
-    # an all-reduce over the devices at every iteration: 7x slower on 2 CPU devices.
-    local = jax.shard_map(body, mesh=mesh, in_specs=(seeds, jax.sharding.PartitionSpec()),
-                          out_specs=seeds)
-    return jax.jit(local, donate_argnums=0, out_shardings=sharding), sharding
-
-
 def make_runner(cfg: Config, params=None, devices=None,
-                pad_multiple: int = PAD_MULTIPLE, split_tests: bool | None = None) -> Runner:
+                pad_multiple: int = PAD_MULTIPLE) -> Runner:
     """The batched, jit-compiled protocol: ``init(keys)`` and ``chunk(state, i)``.
 
     ``params``: the env params every run starts from (default: the config's); with
@@ -755,13 +666,7 @@ def make_runner(cfg: Config, params=None, devices=None,
 
     ``pad_multiple``: every batch a device runs (``init`` and each chunk of
     :func:`run_batch`) is padded to a multiple of this many runs (:data:`PAD_MULTIPLE`,
-    what makes results independent of the batch size; 1: no padding).
-
-    ``split_tests`` (None: where :func:`splits_tests` allows it; False: never; True: required)
-    gives the runner a second, frozen program for test trials (``Runner.frozen``), which
-    :func:`run_batch` runs for the runs in a test trial once the learning runs fit a
-    smaller batch: the same results (tests/imqelm_jax/test_protocol.py), and a test step
-    costs about a robot step instead of a learning step."""
+    what makes results independent of the batch size; 1: no padding)."""
     validate(cfg)
     if not (isinstance(pad_multiple, int) and pad_multiple >= 1):
         raise ValueError(f"pad_multiple must be an integer >= 1 (got {pad_multiple!r})")
@@ -791,23 +696,25 @@ def make_runner(cfg: Config, params=None, devices=None,
         state = init_jit(keys, hyper)
         return jax.tree.map(lambda x: x[:n], state) if extra else state
 
-    allowed = splits_tests(cfg, agent_lib)
-    if split_tests and not allowed:
-        raise ValueError(f"split_tests: {cfg.algo} under this protocol cannot run its test "
-                         "trials apart (protocol.splits_tests)")
-    split = allowed if split_tests is None else bool(split_tests)
-    # split, runs may wait out part of a chunk: their draws go by their own step counts
-    mode = "own_t" if split else "lockstep"
-    chunk, sharding = _jit_chunk(lambda rs, i: _chunk(rs, i, cfg, params, agent_lib, mode),
-                                 devs)
-    frozen = None
-    if split:
-        fchunk, _ = _jit_chunk(
-            lambda rs, i: _chunk(rs, i, cfg, params, agent_lib, "frozen"), devs)
-        frozen = Runner(init=None, chunk=fchunk, cfg=cfg, compiled={}, sharding=sharding,
-                        pad_multiple=pad_multiple, pending={})
+    def body(rs, i):
+        return _chunk(rs, i, cfg, params, agent_lib)
+
+    if len(devs) == 1:
+        chunk = jax.jit(body, donate_argnums=0)
+        return Runner(init=init, chunk=chunk, cfg=cfg, compiled={}, pad_multiple=pad_multiple,
+                      pending={})
+    mesh = jax.make_mesh((len(devs),), ("seeds",), devices=devs,
+                         axis_types=(jax.sharding.AxisType.Auto,))
+    seeds = jax.sharding.PartitionSpec("seeds")
+    sharding = jax.sharding.NamedSharding(mesh, seeds)
+    # shard_map, not a partitioned jit: each device runs its own vmapped while loops over
+    # its own runs. Partitioned by GSPMD, every loop's predicate (any run still going) is
+    # an all-reduce over the devices at every iteration: 7x slower on 2 CPU devices.
+    local = jax.shard_map(body, mesh=mesh, in_specs=(seeds, jax.sharding.PartitionSpec()),
+                          out_specs=seeds)
+    chunk = jax.jit(local, donate_argnums=0, out_shardings=sharding)
     return Runner(init=init, chunk=chunk, cfg=cfg, compiled={}, sharding=sharding,
-                  pad_multiple=pad_multiple, pending={}, frozen=frozen)
+                  pad_multiple=pad_multiple, pending={})
 
 
 def _take(tree, idx):
@@ -862,15 +769,8 @@ def precompile_compactions(runner: Runner, state: RunState,
     full-size compile (``benchmarks.sweep.run_algo``), they compile while the full batch
     runs and are ready before it shrinks, where the compile started at half the batch
     made a sweep wait for it (7-8 s a size). The same executables: no result changes."""
-    n = int(state.done.shape[0])
-    sizes = compaction_sizes(runner, n, min_batch)
-    if runner.frozen is not None:  # the test trials' program, its full size first
-        runner.frozen.precompile(state, n)
-    for size in sizes:
+    for size in compaction_sizes(runner, int(state.done.shape[0]), min_batch):
         runner.precompile(state, size)
-    if runner.frozen is not None:
-        for size in sizes:
-            runner.frozen.precompile(state, size)
 
 
 def run_batch(
@@ -904,8 +804,6 @@ def run_batch(
     state = _pad(state, runner.padded_size(n_runs))
     if sharding is not None:
         state = jax.device_put(state, sharding)
-    if runner.frozen is not None:
-        return _run_split(runner, state, n_runs, start_chunk, on_chunk, compact, min_batch)
     i = start_chunk
     p = runner.cfg.protocol
     max_chunks = -(-p.max_steps // p.chunk_steps)
@@ -952,97 +850,6 @@ def run_batch(
         if on_chunk is not None:
             on_chunk(merged(), i)
     return merged()
-
-
-def _rows(order, size: int, *pools):
-    """``order`` (row indices) filled up to ``size`` rows from ``pools`` in turn: the
-    rows of a working batch, and how many of each pool it took."""
-    parts, taken, left = [order], [], size - order.size
-    for pool in pools:
-        take = pool[:max(0, left)]
-        parts.append(take)
-        taken.append(take.size)
-        left -= take.size
-    return np.concatenate(parts).astype(np.int64), taken
-
-
-def _run_split(runner: Runner, state: RunState, n_runs: int, i: int, on_chunk,
-               compact: bool, min_batch: int) -> RunState:
-    """:func:`run_batch` with the test trials apart (``runner.frozen``): after each chunk,
-    the runs that learn go to the learning program in the smallest working batch that
-    holds them (padded with finished runs, then with runs in a test trial, which go on
-    with it there), and the other runs in a test trial to the frozen program, in its own
-    smallest batch. A run whose test trial falls waits in the frozen program until the
-    chunk ends, then learns again from its own step count (the learning program's
-    ``"own_t"`` draws), so the split changes no result (tests/imqelm_jax/
-    test_protocol.py). A size is used once its program is ready (compiled, or compiled in
-    the background: by :func:`precompile_compactions`, or here once the runs it would
-    hold are half its next larger size), so no batch waits for a compile while a larger
-    size could run."""
-    frozen = runner.frozen
-    p = runner.cfg.protocol
-    sharding = runner.sharding
-    n = int(state.done.shape[0])
-    sizes = [n] + (compaction_sizes(runner, n, min_batch) if compact else [])
-    frozen.precompile(state, n)
-
-    def fit(count, r):
-        """The smallest ready size that holds ``count`` rows (the full size always), or
-        None where ``r`` has no ready size that large."""
-        ok = [b for b in sizes if b >= count and r.is_ready(b)]
-        if not ok and r is runner:
-            return n
-        return min(ok) if ok else None
-
-    def whole(rows):
-        return rows.size == n and bool((rows == np.arange(n)).all())
-
-    def run(r, rows):
-        if whole(rows):
-            cur = full  # the whole batch in order: no copy (the chunk donates it)
-        else:
-            cur = _take(full, rows)
-            if sharding is not None:
-                cur = jax.device_put(cur, sharding)
-        return r.compile_for(cur)(cur, jnp.asarray(i, jnp.int32))
-
-    # every not-finished run advances at least one step a chunk (a test trial's fall ends
-    # its chunk), so the steps' chunks plus one a fall bound the loop
-    bound = i + -(-p.max_steps // p.chunk_steps) + p.max_failures + 2
-    full = state
-    while i < bound:
-        done, on = np.asarray(full.done), np.asarray(full.test.on)
-        if done.all():
-            break
-        learn = np.flatnonzero(~done & ~on)
-        test, idle = np.flatnonzero(~done & on), np.flatnonzero(done)
-        for r, count in ((runner, learn.size), (frozen, test.size)):
-            for b in sizes[1:]:
-                if 0 < count <= 2 * b:  # a size about to hold them: compile it now
-                    r.precompile(full, b)
-        size_t = fit(test.size, frozen) if test.size else None
-        if size_t is None:  # no ready frozen program: the tests run with the learners
-            learn, test = np.concatenate([learn, test]), test[:0]
-        rows_l, (_, in_l) = _rows(learn, fit(learn.size, runner) if learn.size else 0,
-                                  idle, test)
-        taken, test = test[:in_l], test[in_l:]  # the learning batch's, the others
-        outs = []
-        if test.size:
-            rows_t, _ = _rows(test, fit(test.size, frozen), idle, learn, taken)
-            outs.append((rows_t, run(frozen, rows_t)))
-        if learn.size:
-            outs.append((rows_l, run(runner, rows_l)))
-        # as in run_batch: every device's shard finished before any collective below
-        jax.block_until_ready([o for _, o in outs])
-        # the learning batch's rows last: a run of it that padded the frozen batch comes
-        # back from that one unchanged (masked there) or stepped twice; the learning
-        # batch's state is the one kept
-        for rows, out in outs:
-            full = out if whole(rows) else _put(full, rows, out)
-        i += 1
-        if on_chunk is not None:
-            on_chunk(full if n == n_runs else jax.tree.map(lambda x: x[:n_runs], full), i)
-    return full if n == n_runs else jax.tree.map(lambda x: x[:n_runs], full)
 
 
 def summarize_runs(state: RunState, cfg: Config, dt: float) -> dict[str, np.ndarray]:

@@ -361,56 +361,8 @@ def test_a_failed_test_asks_the_stall_rule(history, redrawn):
     assert bool(need_redraw) == redrawn
 
 
-# --- test trials in a program of their own (protocol.splits_tests) -----------------------
-
-def _wait_for_compiles(runner):
-    for r in (runner, runner.frozen):
-        for fut in list(r.pending.values()):
-            fut.result()
-
-
-@pytest.mark.parametrize("algo", ["im-q-elm", "im-elm-ac-grad"])
-def test_test_trials_apart_change_no_result(algo, monkeypatch):
-    """The runs in a test trial stepped by the frozen program (while the learning runs fit
-    a smaller batch), a run whose test fell waiting out its chunk there, then learning on
-    from its own step count: every leaf of the final state is the one the learning
-    program alone gives. Four test trials, one on a robot that fails some controllers."""
-    base = C.for_algo(_paper_small(4, test_robots=C.ACCEPTANCE_ROBOTS[:12]
-                                   + (1.0, 1.0, 0.5, 1.0)), algo)
-    cfg = replace(base, protocol=replace(base.protocol, chunk_steps=512, max_steps=20_000))
-    keys = _keys(list(range(16)))
-    together = P.run_batch(P.make_runner(cfg, split_tests=False), keys, min_batch=4)
-    runner = P.make_runner(cfg)
-    assert runner.frozen is not None  # the default where splits_tests allows it
-    P.precompile_compactions(runner, runner.init(keys), min_batch=4)
-    _wait_for_compiles(runner)
-    calls = []
-    compile_for = P.Runner.compile_for
-    monkeypatch.setattr(P.Runner, "compile_for", lambda self, st: calls.append(
-        (self.init is None, int(st.done.shape[0]))) or compile_for(self, st))
-    apart = P.run_batch(runner, keys, min_batch=4)
-    assert any(frozen for frozen, _ in calls) and (False, 8) in calls, calls  # apart
-    assert int(together.test.falls.sum()) > 0 and bool(together.success.any())
-    for a, b in zip(jax.tree.leaves(together), jax.tree.leaves(apart), strict=True):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-
-
-def test_test_trials_run_apart_only_where_a_runs_steps_are_its_own():
-    cfg = _paper_small(1)
-    assert P.splits_tests(cfg)
-    assert not P.splits_tests(_paper_small(0))  # no test trials
-    window = replace(cfg, agent=replace(cfg.agent, solver="window"))
-    assert not P.splits_tests(window)  # a block solve
-    assert not P.splits_tests(C.for_algo(cfg, "im-q-discrete"))  # replay, begin_chunk
-    long_trace = replace(cfg, protocol=replace(cfg.protocol, trace_steps=301))
-    assert not P.splits_tests(long_trace)  # test steps in the training trace
-    assert P.make_runner(window).frozen is None
-    assert P.make_runner(cfg, split_tests=False).frozen is None
-    with pytest.raises(ValueError, match="split_tests"):
-        P.make_runner(window, split_tests=True)
-
-
 def test_compaction_sizes_stop_where_the_padding_allows_nothing_smaller(small_cfg):
+    # a min_batch under the padding used to loop for ever (8 // 4 padded back to 8)
     runner = P.make_runner(small_cfg)
     assert P.compaction_sizes(runner, 16, min_batch=4) == [8]
     assert P.compaction_sizes(runner, 8, min_batch=1) == []
