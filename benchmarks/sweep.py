@@ -550,8 +550,11 @@ def run_algo(cfg, n_runs: int, seed: int, progress: bool = True, ckpt_dir: Path 
     n_runs = n_runs * n_points  # from here on: the whole batch
 
     t0 = time.perf_counter()
+    # the full-size chunk compiles in the background from the state's shapes while the
+    # init compiles and runs here: two compiles on two cores (the same programs)
+    runner.precompile(jax.eval_shape(runner.init, keys, hyper), n_runs)
     state = runner.init(keys, hyper)
-    runner.compile_for(state)  # the full-size chunk
+    runner.compile_for(state)  # the full-size chunk (waits for the compile above)
     compile_s = time.perf_counter() - t0
     protocol.precompile_compactions(runner, state)  # the smaller ones, in the background
     meta = {"config": C.to_dict(cfg), "seed": seed, "n_runs": n_runs,
