@@ -110,6 +110,15 @@ class ProtocolConfig:
     # at the tolerances a built robot is to meet (say its wheel radius -30 %), which a
     # controller then has balanced once before it counts as learned (docs/robustness.md)
     test_robots: tuple[float, ...] = ()
+    # which program steps the test trials: "learning", the learning program (the learning
+    # update computed and dropped: a test step costs a learning step); "frozen", a program
+    # of their own with the greedy force and no update (about 12 times cheaper a step),
+    # the runs sorted between the two after every chunk (protocol.run_batch). Each is a
+    # function of the run's key and config alone; the two differ in rare runs, because
+    # the two programs round the action ELM's output differently in its last bit, which
+    # turns the greedy force at a level's midpoint (docs/performance.md, session 16).
+    # "frozen" needs a learner that does nothing at a block's end (protocol.splits_tests)
+    test_program: str = "learning"
     # perturbations during training trials (robot only; issue 14's "noise and pushes during
     # training"), so that the learner meets the disturbances the robustness test applies
     # (imqelm_jax/robustness.py): Gaussian noise on the observed theta (rad) and theta_dot
@@ -249,6 +258,7 @@ def validate_protocol(c: ProtocolConfig, prefix: str = "protocol.") -> ProtocolC
     if c.test_robots and not c.test_trials:
         raise ConfigError(f"{p}test_robots needs {p}test_trials >= 1 (the robots are the "
                           f"test trials'), got test_trials {c.test_trials}")
+    _check_choice(p + "test_program", c.test_program, ("learning", "frozen"))
     if c.test_robots and c.test_randomise:
         raise ConfigError(f"{p}test_robots and {p}test_randomise are two ways to choose a "
                           f"test trial's robot: set one (test_randomise {c.test_randomise})")
@@ -280,6 +290,20 @@ def validate(cfg: Config) -> Config:
                 raise ConfigError(f"protocol.{name} must be 0 unless env is a robot (twip, "
                                   "nxtway: it acts on the robot's parameters or state); "
                                   f"got env {cfg.env!r}")
+    if cfg.protocol.test_program == "frozen":
+        p, why = cfg.protocol, None
+        blockwise = getattr(alg.module, "blockwise", None)
+        if not p.test_trials:
+            why = "needs protocol.test_trials >= 1"
+        elif p.trace_steps > p.success_steps:
+            why = (f"needs protocol.trace_steps <= protocol.success_steps (the training trace "
+                   f"holds no test step), got {p.trace_steps} > {p.success_steps}")
+        elif (blockwise is None or blockwise(cfg.agent)
+              or hasattr(alg.module, "begin_chunk")):
+            why = (f"needs a learner that does nothing at a block's end ({cfg.algo} with "
+                   "this agent config stores, solves or begins chunks)")
+        if why:
+            raise ConfigError(f"protocol.test_program 'frozen' {why}")
     if cfg.agent.solve_every > cfg.protocol.chunk_steps or (
         cfg.protocol.chunk_steps % cfg.agent.solve_every
     ):

@@ -657,6 +657,13 @@ def _observe_only(state: IMQELMState, obs, level, r_ex, next_obs, terminal, acti
     return new, info, record
 
 
+def blockwise(cfg: IMQELMConfig) -> bool:
+    """Whether the learner works at a block's end (the window solver's :func:`store` and
+    :func:`solve`); the recursive solver learns inside :func:`observe` alone, so a run's
+    steps depend on its own step count only (``protocol.splits_tests``)."""
+    return cfg.solver == "window"
+
+
 def store(state: IMQELMState, block, cfg: IMQELMConfig) -> IMQELMState:
     """``solver = "window"``: a block of :func:`observe` records ``(s, a, r, s', fell,
     active)``, each (solve_every, ...), its active steps written into the ring (a run that

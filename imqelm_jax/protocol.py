@@ -29,6 +29,7 @@ import numpy as np
 import envs
 from envs import twip
 from imqelm_jax import algorithms, fast_prng
+from imqelm_jax.agent import StepInfo
 from imqelm_jax.config import Config, validate
 
 # every draw of the learning loop fused into one kernel instead of a loop of five
@@ -258,17 +259,30 @@ def _where_index(write, index, size: int):
     return jnp.where(write, index, size).astype(jnp.int32)
 
 
-def _advance(rs: RunState, u: chex.Array, cfg: Config, params, agent_lib):
+def _advance(rs: RunState, u: chex.Array, cfg: Config, params, agent_lib,
+             phase: str | None = None):
     """One agent-environment step of one run (§3.3 steps 2 to 7), masked when done, up to
     what a fall asks for: returns the transition record, the new run state (after a fall
     still at the fallen robot's state, the agent's trial ended) and the two masks
     ``(reset, redraw)``: this run fell (a new initial state is due), and its agent is to
     be re-drawn (always false unless the algorithm splits its on_failure,
     :func:`_split_failure`). :func:`_step` (one run) and :func:`_chunk` (the batch) finish
-    the step."""
+    the step.
+
+    ``phase`` (``protocol.test_program`` "frozen": :func:`make_runner`'s two programs):
+    ``"learn"``, the run is masked while in a test trial (one that passes its training
+    trial waits out the chunk); ``"test"``, the frozen program, the step of a test trial
+    only: the controller's greedy force, no exploration and no learning update, so that a
+    test step costs about what the robot's does; the run is masked unless it is in a test
+    trial (one whose test trial fell waits out the chunk). None: every step here."""
     env = envs.make(cfg.env)
     a_cfg, p = cfg.agent, cfg.protocol
     active = ~rs.done
+    frozen = phase == "test"
+    if phase == "learn":
+        active = active & ~rs.test.on
+    elif frozen:
+        active = active & rs.test.on
     obs = rs.obs
     testing = jnp.zeros((), bool) if rs.test is None else rs.test.on
     robot = None if rs.test is None else test_robot(rs.key, rs.test.started - 1, cfg, params)
@@ -278,9 +292,12 @@ def _advance(rs: RunState, u: chex.Array, cfg: Config, params, agent_lib):
         # step through this select differently in the sharded program and the 1-device
         # one, and runs parted by device count (tests/imqelm_jax/test_sharding.py)
         params = jax.lax.optimization_barrier(params)
-    idx, level = agent_lib.act(rs.agent, obs, u, a_cfg)
-    if rs.test is not None:  # a test trial: the frozen controller
-        level = jnp.where(testing, agent_lib.act_greedy(rs.agent, obs, a_cfg), level)
+    if frozen:
+        idx, level = None, agent_lib.act_greedy(rs.agent, obs, a_cfg)
+    else:
+        idx, level = agent_lib.act(rs.agent, obs, u, a_cfg)
+        if rs.test is not None:  # a test trial: the frozen controller
+            level = jnp.where(testing, agent_lib.act_greedy(rs.agent, obs, a_cfg), level)
     force = level_to_force(level, params)
     # a fresh key a step for the sensors' noise (envs.twip.measure); ideal sensors ignore it,
     # and the unused draw is compiled away
@@ -298,8 +315,12 @@ def _advance(rs: RunState, u: chex.Array, cfg: Config, params, agent_lib):
         noise = jnp.stack([p.train_noise_theta * z[0], p.train_noise_theta_dot * z[1]])
         noise = jnp.where(testing, 0.0, noise)
         seen_obs = next_obs.at[:2].add(noise.astype(next_obs.dtype))
-    agent, si, record = agent_lib.observe(rs.agent, obs, idx, r_ex, seen_obs, fell,
-                                          active & ~testing, a_cfg)
+    if frozen:  # what observe gives a test step: the agent as it is; no record
+        zero = jnp.zeros((), jnp.float32)
+        agent, si, record = rs.agent, StepInfo(zero, zero, zero, zero, zero), None
+    else:
+        agent, si, record = agent_lib.observe(rs.agent, obs, idx, r_ex, seen_obs, fell,
+                                              active & ~testing, a_cfg)
 
     trial_t = rs.trial_t + 1
     violated = jnp.abs(next_obs[0]) >= p.settle_band
@@ -454,15 +475,15 @@ def _where_rows(mask: chex.Array, fn, tree, args=()):
     return tree
 
 
-def batch_step(cfg: Config, prm, prm_axis, agent_lib):
+def batch_step(cfg: Config, prm, prm_axis, agent_lib, phase: str | None = None):
     """One step of a batch of runs: ``one(rs, u) -> (rs, records)``, ``rs`` batched on axis
     0 and ``u`` (B,). ``prm``: the env params, unbatched (``prm_axis`` None) or one per run
     (``prm_axis`` 0). :func:`_advance` vmapped over the runs; then the runs that fell get
     their new initial state, and the runs whose agent stalled their re-draw, each computed
-    for those runs only (:func:`_where_rows`)."""
+    for those runs only (:func:`_where_rows`). ``phase``: as :func:`_advance`'s."""
     run_cfg = lambda r: _run_cfg(cfg, r.hyper)  # noqa: E731  this run's traced values
     split = _split_failure(agent_lib)
-    advance = jax.vmap(lambda r, u, pr: _advance(r, u, run_cfg(r), pr, agent_lib),
+    advance = jax.vmap(lambda r, u, pr: _advance(r, u, run_cfg(r), pr, agent_lib, phase),
                        in_axes=(0, 0, prm_axis))
 
     def reset_one(r, pr):
@@ -493,7 +514,7 @@ def batch_step(cfg: Config, prm, prm_axis, agent_lib):
 
 
 def _chunk(rs: RunState, chunk_index: chex.Array, cfg: Config, params,
-           agent_lib) -> RunState:
+           agent_lib, mode: str = "lockstep") -> RunState:
     """Advances a batch of runs (``rs`` batched on axis 0) by ``chunk_steps`` steps: blocks
     of ``solve_every`` steps, each followed by the closed-form solve. Random numbers are
     drawn once per chunk, as a block, from ``fold_in(key, 2, chunk_index)``: one
@@ -503,31 +524,59 @@ def _chunk(rs: RunState, chunk_index: chex.Array, cfg: Config, params,
     new initial state, and the runs whose agent stalled their re-draw, each computed for
     those runs only (:func:`_where_rows`): the batch-level part of the step, the one
     place where runs meet (they never exchange values, so run i's result is the same in
-    any batch)."""
+    any batch).
+
+    ``mode``: ``"lockstep"``, every run at step ``chunk_index * chunk_steps`` (as
+    :func:`run_batch` runs them with ``protocol.test_program`` "learning"); ``"learn"``,
+    the learning program of ``test_program`` "frozen": each run's draws taken at its own
+    step count (the blocks of its own chunk and the next, from its own offset in them: the
+    same numbers as lockstep for a run at the chunk's start), so that a run that waited
+    part of a chunk out goes on as if it had not, and runs in a test trial masked;
+    ``"test"``, the test trials' program (:func:`_advance`'s phase: no draws, no block
+    solve)."""
     p, a_cfg = cfg.protocol, cfg.agent
     n_solves = p.chunk_steps // a_cfg.solve_every
     run_cfg = lambda r: _run_cfg(cfg, r.hyper)  # noqa: E731  this run's traced values
 
-    def draws(key):
-        ck = _stream_key(key, 2, chunk_index)
+    def block_draws(key, c):
+        ck = _stream_key(key, 2, c)
         us = jax.random.uniform(jax.random.fold_in(ck, 0), (n_solves, a_cfg.solve_every))
         return us, jax.random.split(jax.random.fold_in(ck, 1), n_solves)
 
-    uniforms, solve_keys = jax.vmap(draws)(rs.key)  # (B, n_solves, solve_every), (B, n_solves)
-    uniforms = jnp.moveaxis(uniforms, 0, -1)  # (n_solves, solve_every, B)
-    solve_keys = jnp.swapaxes(solve_keys, 0, 1)
+    def draws(key):
+        return block_draws(key, chunk_index)
+
+    def own_draws(key, t):
+        c, off = t // p.chunk_steps, t % p.chunk_steps
+        (u0, sk), (u1, _) = block_draws(key, c), block_draws(key, c + 1)
+        us = jax.lax.dynamic_slice(jnp.concatenate([u0.reshape(-1), u1.reshape(-1)]),
+                                   (off,), (p.chunk_steps,))
+        return us.reshape(n_solves, a_cfg.solve_every), sk
+
     # the run's own robot, once per chunk (the nominal one, unbatched, unless randomised)
     if p.randomise_params == 0:
         prm, prm_axis = params, None
     else:
         prm = jax.vmap(lambda r: run_params(r.key, run_cfg(r), params))(rs)
         prm_axis = 0
+    if mode == "test":
+        one = batch_step(cfg, prm, prm_axis, agent_lib, phase="test")
+        u = jnp.zeros(rs.done.shape, jnp.float32)  # unused: the greedy force
+        rs, _ = jax.lax.scan(lambda r, _: (one(r, u)[0], None), rs, None,
+                             length=p.chunk_steps)
+        return rs
+    if mode == "learn":
+        uniforms, solve_keys = jax.vmap(own_draws)(rs.key, rs.t)
+    else:
+        uniforms, solve_keys = jax.vmap(draws)(rs.key)  # (B, n_solves, solve_every), (B, n_solves)
+    uniforms = jnp.moveaxis(uniforms, 0, -1)  # (n_solves, solve_every, B)
+    solve_keys = jnp.swapaxes(solve_keys, 0, 1)
 
     # an online learner (every update inside observe) has neither a buffer to store
     # nor a block solve
     store = getattr(agent_lib, "store", None)
     solve = getattr(agent_lib, "solve", None)
-    one = batch_step(cfg, prm, prm_axis, agent_lib)
+    one = batch_step(cfg, prm, prm_axis, agent_lib, "learn" if mode == "learn" else None)
 
     def block(rs, xs):
         us, sk = xs
@@ -574,6 +623,17 @@ class Runner(NamedTuple):
 
     #: batch size -> a compile started in the background (:meth:`precompile`)
     pending: dict | None = None
+    #: the test trials' program (:func:`splits_tests`), a Runner of its own (its ``init``
+    #: None), or None: test trials run in the learning program
+    frozen: Any = None
+
+    def is_ready(self, b: int) -> bool:
+        """Whether the chunk for a batch of ``b`` runs (padded) is compiled, or its
+        background compile has finished: :func:`run_batch` uses a size only then, so that
+        no batch waits for a compile while another size could run."""
+        b = self.padded_size(b)
+        fut = None if self.pending is None else self.pending.get(b)
+        return b in self.compiled or (fut is not None and fut.done())
 
     def _spec(self, state: RunState, b: int):
         return jax.tree.map(
@@ -649,6 +709,32 @@ def _devices(devices) -> list:
 PAD_MULTIPLE = 8
 
 
+def splits_tests(cfg: Config) -> bool:
+    """Whether :func:`run_batch` runs this config's test trials in a program of their own
+    (``protocol.test_program`` "frozen"; ``config.validate`` allows it where the learner
+    does nothing at a block's end or a chunk's start, so that a run's steps depend on its
+    own step count alone and it may wait out part of a chunk, and where no test step
+    falls in the training trace, whose diagnostics come from the learning update)."""
+    return cfg.protocol.test_program == "frozen"
+
+
+def _jit_chunk(body, devs):
+    """``body(state, chunk_index)`` jitted, its state donated: on one device as it is, on
+    several under ``shard_map`` (returns the chunk and its sharding, None on one)."""
+    if len(devs) == 1:
+        return jax.jit(body, donate_argnums=0), None
+    mesh = jax.make_mesh((len(devs),), ("seeds",), devices=devs,
+                         axis_types=(jax.sharding.AxisType.Auto,))
+    seeds = jax.sharding.PartitionSpec("seeds")
+    sharding = jax.sharding.NamedSharding(mesh, seeds)
+    # shard_map, not a partitioned jit: each device runs its own vmapped while loops over
+    # its own runs. Partitioned by GSPMD, every loop's predicate (any run still going) is
+    # an all-reduce over the devices at every iteration: 7x slower on 2 CPU devices.
+    local = jax.shard_map(body, mesh=mesh, in_specs=(seeds, jax.sharding.PartitionSpec()),
+                          out_specs=seeds)
+    return jax.jit(local, donate_argnums=0, out_shardings=sharding), sharding
+
+
 def make_runner(cfg: Config, params=None, devices=None,
                 pad_multiple: int = PAD_MULTIPLE) -> Runner:
     """The batched, jit-compiled protocol: ``init(keys)`` and ``chunk(state, i)``.
@@ -666,7 +752,12 @@ def make_runner(cfg: Config, params=None, devices=None,
 
     ``pad_multiple``: every batch a device runs (``init`` and each chunk of
     :func:`run_batch`) is padded to a multiple of this many runs (:data:`PAD_MULTIPLE`,
-    what makes results independent of the batch size; 1: no padding)."""
+    what makes results independent of the batch size; 1: no padding).
+
+    With ``protocol.test_program`` "frozen" (:func:`splits_tests`) the runner has a second,
+    frozen program for test trials (``Runner.frozen``), and :func:`run_batch` sorts the
+    runs between the two: a test step then costs about a robot step instead of a
+    learning step."""
     validate(cfg)
     if not (isinstance(pad_multiple, int) and pad_multiple >= 1):
         raise ValueError(f"pad_multiple must be an integer >= 1 (got {pad_multiple!r})")
@@ -696,25 +787,19 @@ def make_runner(cfg: Config, params=None, devices=None,
         state = init_jit(keys, hyper)
         return jax.tree.map(lambda x: x[:n], state) if extra else state
 
-    def body(rs, i):
-        return _chunk(rs, i, cfg, params, agent_lib)
-
-    if len(devs) == 1:
-        chunk = jax.jit(body, donate_argnums=0)
-        return Runner(init=init, chunk=chunk, cfg=cfg, compiled={}, pad_multiple=pad_multiple,
-                      pending={})
-    mesh = jax.make_mesh((len(devs),), ("seeds",), devices=devs,
-                         axis_types=(jax.sharding.AxisType.Auto,))
-    seeds = jax.sharding.PartitionSpec("seeds")
-    sharding = jax.sharding.NamedSharding(mesh, seeds)
-    # shard_map, not a partitioned jit: each device runs its own vmapped while loops over
-    # its own runs. Partitioned by GSPMD, every loop's predicate (any run still going) is
-    # an all-reduce over the devices at every iteration: 7x slower on 2 CPU devices.
-    local = jax.shard_map(body, mesh=mesh, in_specs=(seeds, jax.sharding.PartitionSpec()),
-                          out_specs=seeds)
-    chunk = jax.jit(local, donate_argnums=0, out_shardings=sharding)
+    split = splits_tests(cfg)
+    # split, runs may wait out part of a chunk: their draws go by their own step counts
+    mode = "learn" if split else "lockstep"
+    chunk, sharding = _jit_chunk(lambda rs, i: _chunk(rs, i, cfg, params, agent_lib, mode),
+                                 devs)
+    frozen = None
+    if split:
+        fchunk, _ = _jit_chunk(
+            lambda rs, i: _chunk(rs, i, cfg, params, agent_lib, "test"), devs)
+        frozen = Runner(init=None, chunk=fchunk, cfg=cfg, compiled={}, sharding=sharding,
+                        pad_multiple=pad_multiple, pending={})
     return Runner(init=init, chunk=chunk, cfg=cfg, compiled={}, sharding=sharding,
-                  pad_multiple=pad_multiple, pending={})
+                  pad_multiple=pad_multiple, pending={}, frozen=frozen)
 
 
 def _take(tree, idx):
@@ -769,8 +854,15 @@ def precompile_compactions(runner: Runner, state: RunState,
     full-size compile (``benchmarks.sweep.run_algo``), they compile while the full batch
     runs and are ready before it shrinks, where the compile started at half the batch
     made a sweep wait for it (7-8 s a size). The same executables: no result changes."""
-    for size in compaction_sizes(runner, int(state.done.shape[0]), min_batch):
+    n = int(state.done.shape[0])
+    sizes = compaction_sizes(runner, n, min_batch)
+    if runner.frozen is not None:  # the test trials' program, its full size first
+        runner.frozen.precompile(state, n)
+    for size in sizes:
         runner.precompile(state, size)
+    if runner.frozen is not None:
+        for size in sizes:
+            runner.frozen.precompile(state, size)
 
 
 def run_batch(
@@ -804,6 +896,8 @@ def run_batch(
     state = _pad(state, runner.padded_size(n_runs))
     if sharding is not None:
         state = jax.device_put(state, sharding)
+    if runner.frozen is not None:
+        return _run_split(runner, state, n_runs, start_chunk, on_chunk, compact, min_batch)
     i = start_chunk
     p = runner.cfg.protocol
     max_chunks = -(-p.max_steps // p.chunk_steps)
@@ -850,6 +944,114 @@ def run_batch(
         if on_chunk is not None:
             on_chunk(merged(), i)
     return merged()
+
+
+def _movers(runner: Runner):
+    """Jitted ``take(state, rows)`` and ``put(state, rows, sub)`` of a working batch, each
+    device moving rows of its own shard only (``rows`` (devices, k) indices into the
+    device's shard, sharded like the runs; a row index past the shard puts nothing): a
+    gather across devices cost 11 times as much (docs/performance.md, session 16)."""
+    def take(st, rows):
+        return jax.tree.map(lambda x: x[rows[0]], st)
+
+    def put(st, rows, sub):
+        return jax.tree.map(lambda x, y: x.at[rows[0]].set(y, mode="drop"), st, sub)
+
+    if runner.sharding is None:
+        return jax.jit(take), jax.jit(put, donate_argnums=0)
+    mesh, seeds = runner.sharding.mesh, jax.sharding.PartitionSpec("seeds")
+    return (jax.jit(jax.shard_map(take, mesh=mesh, in_specs=(seeds, seeds), out_specs=seeds)),
+            jax.jit(jax.shard_map(put, mesh=mesh, in_specs=(seeds, seeds, seeds),
+                                  out_specs=seeds), donate_argnums=0))
+
+
+def _run_split(runner: Runner, state: RunState, n_runs: int, i: int, on_chunk,
+               compact: bool, min_batch: int) -> RunState:
+    """:func:`run_batch` with the test trials in their own program (``runner.frozen``,
+    ``protocol.test_program`` "frozen"). After each chunk, on each device, the runs that
+    learn go to the learning program's working batch and those in a test trial to the
+    frozen program's, each the smallest compaction size that holds the device with the
+    most of them, padded with runs the program masks (finished ones, then the other
+    phase's). A run that passes its training trial waits out the chunk in the learning
+    program, one whose test trial falls in the frozen program; either goes on from its
+    own step count (the ``"learn"`` draws), so that its result is the same whatever the
+    batch, the device count or the moment a program is ready (tests/imqelm_jax/
+    test_protocol.py). A size is used once its program is ready (compiled, or compiled in
+    the background: by :func:`precompile_compactions`, or here once the runs it would
+    hold are half its next larger size); the runs in a test trial wait while no frozen
+    program is."""
+    frozen = runner.frozen
+    sharding = runner.sharding
+    n = int(state.done.shape[0])
+    n_dev = runner.n_devices
+    m = n // n_dev  # each device's shard
+    sizes = [n] + (compaction_sizes(runner, n, min_batch) if compact else [])
+    frozen.precompile(state, n)
+    take, put = _movers(runner)
+
+    def fit(count, r):
+        """The smallest ready size whose per-device share holds ``count`` runs, or None."""
+        ok = [b for b in sizes if b // n_dev >= count and r.is_ready(b)]
+        return min(ok) if ok else None
+
+    def batch(order, k, *pools):
+        """Per device: ``order``'s rows and then ``pools``' up to k; and the rows to put
+        back (``order``'s only: the padding is masked, so it is not written)."""
+        take_rows, put_rows = [], []
+        for d in range(n_dev):
+            rows = np.concatenate([order[d], *(pool[d] for pool in pools)])[:k]
+            take_rows.append(rows)
+            put_rows.append(np.where(np.arange(k) < order[d].size, rows, m))
+        as_array = lambda x: jnp.asarray(np.stack(x), jnp.int32)  # noqa: E731
+        t, p_ = as_array(take_rows), as_array(put_rows)
+        if sharding is not None:
+            t, p_ = jax.device_put(t, sharding), jax.device_put(p_, sharding)
+        return t, p_, k == m and all((r == np.arange(m)).all() for r in take_rows)
+
+    full = state
+    while True:
+        done = np.asarray(full.done).reshape(n_dev, m)
+        on = np.asarray(full.test.on).reshape(n_dev, m)
+        if done.all():
+            break
+        learn = [np.flatnonzero(~done[d] & ~on[d]) for d in range(n_dev)]
+        test = [np.flatnonzero(~done[d] & on[d]) for d in range(n_dev)]
+        idle = [np.flatnonzero(done[d]) for d in range(n_dev)]
+        n_learn, n_test = max(x.size for x in learn), max(x.size for x in test)
+        for r, count in ((runner, n_learn), (frozen, n_test)):
+            for b in sizes[1:]:
+                if 0 < count <= 2 * (b // n_dev):  # a size about to hold them: compile it
+                    r.precompile(full, b)
+        b_l = fit(n_learn, runner) if n_learn else None
+        if n_learn and b_l is None:
+            b_l = n  # the full size is always there (the sweep compiles it first)
+        b_t = fit(n_test, frozen) if n_test else None
+        if n_test and b_t is None and not n_learn:
+            frozen.compile_for(full)  # nothing else can run: wait for the compile
+            b_t = n
+        jobs = []
+        if b_t is not None:
+            jobs.append((frozen, *batch(test, b_t // n_dev, idle, learn)))
+        if b_l is not None:
+            jobs.append((runner, *batch(learn, b_l // n_dev, idle, test)))
+        # the batch itself goes to one program at most, and last: the chunk donates it,
+        # so every other program's rows are taken from it first
+        if sum(j[3] for j in jobs) > 1:
+            jobs[0] = (*jobs[0][:3], False)
+        jobs.sort(key=lambda j: j[3])
+        curs = [full if whole else take(full, rows_t) for _, rows_t, _, whole in jobs]
+        outs = [(r.compile_for(cur)(cur, jnp.asarray(i, jnp.int32)), rows_p, whole)
+                for (r, _, rows_p, whole), cur in zip(jobs, curs, strict=True)]
+        # as in run_batch: every device's shard finished before anything below runs
+        jax.block_until_ready([o for o, _, _ in outs])
+        # the whole batch's new state first (the chunk took the old one), then the rows
+        # of the other program into it
+        for out, rows_p, whole in sorted(outs, key=lambda o: not o[2]):
+            full = out if whole else put(full, rows_p, out)
+        i += 1
+        if on_chunk is not None:
+            on_chunk(full if n == n_runs else jax.tree.map(lambda x: x[:n_runs], full), i)
+    return full if n == n_runs else jax.tree.map(lambda x: x[:n_runs], full)
 
 
 def summarize_runs(state: RunState, cfg: Config, dt: float) -> dict[str, np.ndarray]:

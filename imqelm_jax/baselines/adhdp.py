@@ -402,6 +402,12 @@ def observe(state: ADHDPState, obs, action, r_ex, next_obs, terminal, active,
                              action_cycles=a_cycles)
 
 
+def blockwise(cfg: ADHDPConfig) -> bool:
+    """ADHDP learns online: nothing at a block's end (``protocol.splits_tests``)."""
+    del cfg
+    return False
+
+
 def store(state: ADHDPState, block, cfg: ADHDPConfig) -> ADHDPState:
     """Nothing to store: ADHDP learns online."""
     del block, cfg

@@ -132,6 +132,12 @@ def observe(state: ASEState, obs, action, r_ex, next_obs, terminal, active, cfg:
     return new, info, r_hat.astype(jnp.float32)
 
 
+def blockwise(cfg: ASEConfig) -> bool:
+    """ASE/ACE learns online: nothing at a block's end (``protocol.splits_tests``)."""
+    del cfg
+    return False
+
+
 def store(state: ASEState, block, cfg: ASEConfig) -> ASEState:
     """Nothing to store: ASE/ACE learns online."""
     del block, cfg

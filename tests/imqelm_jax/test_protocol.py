@@ -152,16 +152,19 @@ def test_success_test_off_leaves_the_run_state_as_it_was():
     assert runner.init(_keys([0])).test is None  # no leaves: checkpoints unchanged
 
 
-@pytest.mark.parametrize("test_randomise,test_robots",
-                         [(0.0, ()), (0.9, ()), (0.0, (1.0, 1.0, 0.7, 1.0, 1.0, 0.7, 1.0, 1.3))],
-                         ids=["training-robot", "randomised", "listed"])
+@pytest.mark.parametrize("test_randomise,test_robots,program",
+                         [(0.0, (), "learning"), (0.9, (), "learning"),
+                          (0.0, (1.0, 1.0, 0.7, 1.0, 1.0, 0.7, 1.0, 1.3), "learning"),
+                          (0.0, (1.0, 1.0, 0.7, 1.0, 1.0, 0.7, 1.0, 1.3), "frozen")],
+                         ids=["training-robot", "randomised", "listed", "listed-frozen-program"])
 def test_success_test_trains_as_without_it_until_the_first_pass_then_tests_frozen(
-        test_randomise, test_robots):
+        test_randomise, test_robots, program):
     idx = list(range(12))
     plain, _ = _run(_paper_small(0), idx)
     # 0.9: each test trial on a robot of its own, some far from the training robot;
     # listed: test trial j on robot j mod 2 of the list (R -30 %; L -30 % and friction +30 %)
     cfg = _paper_small(2, test_randomise=test_randomise, test_robots=test_robots)
+    cfg = replace(cfg, protocol=replace(cfg.protocol, test_program=program))
     tested, st = _run(cfg, idx)
     p = cfg.protocol
     assert plain["success"].any() and tested["success"].any()
@@ -359,6 +362,97 @@ def test_a_failed_test_asks_the_stall_rule(history, redrawn):
     assert bool(reset) and int(new.failures) == 1 and int(new.test.falls) == 1
     assert not bool(new.test.on)  # training resumes
     assert bool(need_redraw) == redrawn
+
+
+# --- test trials in a program of their own (protocol.test_program "frozen") -------------
+
+def _frozen_program_cfg(algo="im-q-elm"):
+    # four test trials, the last on a robot that fails some controllers
+    base = C.for_algo(_paper_small(4, test_robots=C.ACCEPTANCE_ROBOTS[:12]
+                                   + (1.0, 1.0, 0.5, 1.0)), algo)
+    return replace(base, protocol=replace(base.protocol, chunk_steps=512, max_steps=20_000,
+                                          test_program="frozen"))
+
+
+def _counting(monkeypatch):
+    calls = []
+    compile_for = P.Runner.compile_for
+    monkeypatch.setattr(P.Runner, "compile_for", lambda self, st: calls.append(
+        (self.init is None, int(st.done.shape[0]))) or compile_for(self, st))
+    return calls
+
+
+@pytest.mark.parametrize("algo", ["im-q-elm", "im-elm-ac-grad"])
+def test_frozen_test_program_runs_do_not_depend_on_the_schedule(algo, monkeypatch):
+    """With the test trials in their own program, runs pass between the two programs and
+    wait out parts of chunks; which program runs when depends on the batch, on compaction
+    and on when a compile finishes, but no run's result does: every leaf of the final
+    state is the same with the frozen program ready from the start, ready when its
+    background compile finishes, without compaction, and for a few of the runs alone."""
+    cfg = _frozen_program_cfg(algo)
+    idx = list(range(16))
+    runner = P.make_runner(cfg)
+    assert runner.frozen is not None
+    P.precompile_compactions(runner, runner.init(_keys(idx)), min_batch=4)
+    for r in (runner, runner.frozen):
+        for fut in list(r.pending.values()):
+            fut.result()
+    calls = _counting(monkeypatch)
+    ready = P.run_batch(runner, _keys(idx), min_batch=4)
+    assert any(frozen for frozen, _ in calls) and (False, 8) in calls, calls
+    assert int(ready.test.falls.sum()) > 0 and bool(ready.success.any())
+    runs = [P.run_batch(P.make_runner(cfg), _keys(idx), min_batch=4)]
+    if algo == "im-q-elm":
+        runs.append(P.run_batch(P.make_runner(cfg), _keys(idx), compact=False))
+    for st in runs:
+        for a, b in zip(jax.tree.leaves(ready), jax.tree.leaves(st), strict=True):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    if algo == "im-q-elm":
+        alone = P.run_batch(P.make_runner(cfg), _keys([3, 11, 12]))
+        _assert_same_runs(ready, [3, 11, 12], alone, [0, 1, 2])
+
+
+def test_frozen_test_program_resumes_from_a_chunk_to_the_same_runs():
+    """A checkpoint is the whole batch after a chunk, runs of both programs in it, some
+    waiting: run_batch from it ends where the uninterrupted run ends."""
+    cfg = _frozen_program_cfg()
+    keys = _keys(list(range(16)))
+    runner = P.make_runner(cfg)
+    kept = {}
+
+    def on_chunk(st, i):
+        if i == 12:  # past the first test trials
+            kept["state"] = jax.tree.map(jnp.copy, st)
+
+    whole = P.run_batch(runner, keys, min_batch=4, on_chunk=on_chunk)
+    assert bool(kept["state"].test.on.any()) or int(kept["state"].test.started.sum()) > 0
+    resumed = P.run_batch(P.make_runner(cfg), keys, state=kept["state"], start_chunk=12,
+                          min_batch=4)
+    for a, b in zip(jax.tree.leaves(whole), jax.tree.leaves(resumed), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+@pytest.mark.parametrize("change,msg", [
+    (dict(test_trials=0), "test_trials"),
+    (dict(trace_steps=301), "trace_steps"),
+    (dict(test_program="fast"), "test_program"),
+])
+def test_frozen_test_program_is_refused_where_it_cannot_run(change, msg):
+    cfg = _frozen_program_cfg()
+    bad = replace(cfg, protocol=replace(cfg.protocol, **change))
+    with pytest.raises(C.ConfigError, match=msg):
+        C.validate(bad)
+
+
+@pytest.mark.parametrize("agent", [dict(solver="window"), None], ids=["window", "discrete"])
+def test_frozen_test_program_needs_a_learner_without_block_work(agent):
+    cfg = _frozen_program_cfg()
+    cfg = (replace(cfg, agent=replace(cfg.agent, **agent)) if agent
+           else C.for_algo(cfg, "im-q-discrete"))
+    with pytest.raises(C.ConfigError, match="test_program 'frozen' needs a learner"):
+        C.validate(cfg)
+    assert P.make_runner(replace(cfg, protocol=replace(
+        cfg.protocol, test_program="learning"))).frozen is None
 
 
 def test_compaction_sizes_stop_where_the_padding_allows_nothing_smaller(small_cfg):

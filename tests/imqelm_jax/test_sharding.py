@@ -157,12 +157,26 @@ TEST_ROBOT_SCRIPT = textwrap.dedent("""
     from imqelm_jax import config as C, protocol as P
 
     assert jax.device_count() == 2, jax.devices()
-    keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(0), i))(jnp.arange(16))
+    keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(0), i))(jnp.arange(32))
+    calls = []
+    compile_for = P.Runner.compile_for
+    def counted(self, st):
+        calls.append(self.init is None)
+        return compile_for(self, st)
+    P.Runner.compile_for = counted
     out = {}
     for name, d in json.loads(sys.argv[1]).items():
         cfg = C.from_dict(d)
         for devices in (1, 2):
-            st = P.run_batch(P.make_runner(cfg, devices=devices), keys)
+            runner = P.make_runner(cfg, devices=devices)
+            if runner.frozen is not None and devices == 2:  # ready from the start
+                P.precompile_compactions(runner, runner.init(keys), min_batch=8)
+                for r in (runner, runner.frozen):
+                    for fut in list(r.pending.values()):
+                        fut.result()
+            calls.clear()
+            st = P.run_batch(runner, keys, min_batch=8)
+            out[f"{name}/frozen_calls/{devices}"] = sum(calls)
             out[f"{name}/{devices}"] = {
                 "failures": np.asarray(st.failures).tolist(),
                 "trial_lengths": np.asarray(st.trial_lengths).tolist(),
@@ -174,10 +188,12 @@ TEST_ROBOT_SCRIPT = textwrap.dedent("""
 
 def test_test_trials_on_their_own_robots_match_across_device_counts():
     """A test trial's robot is selected at every step (the training robot's parameters,
-    or the test robot's): sharded over 2 devices, the runs are the 1-device runs bit for
-    bit, for listed test robots (the robust preset's form) and randomised ones. Without
-    the optimisation barrier in ``protocol._advance`` the two programs rounded the env
-    step differently from the third training trial on (session 16)."""
+    or the test robot's): sharded over 2 devices the runs are the 1-device runs, bit for
+    bit, for listed test robots (the robust preset's form) and randomised ones, and with
+    the test trials in their own program (``protocol.test_program`` "frozen", moved
+    between the programs device by device). Without the optimisation barrier in
+    ``protocol._advance`` the 1- and 2-device programs rounded the env step differently
+    from the third training trial on (session 16)."""
     base = C.for_algo(C.preset("paper"), "im-q-elm")
     small = dict(success_steps=300, max_failures=40, chunk_steps=256, trace_steps=64,
                  max_steps=12_000, test_trials=3)
@@ -186,6 +202,8 @@ def test_test_trials_on_their_own_robots_match_across_device_counts():
             base.protocol, test_robots=C.ACCEPTANCE_ROBOTS, **small)),
         "randomised": replace(base, protocol=replace(
             base.protocol, test_randomise=0.3, **small)),
+        "listed-frozen-program": replace(base, protocol=replace(
+            base.protocol, test_robots=C.ACCEPTANCE_ROBOTS, test_program="frozen", **small)),
     }
     env = dict(os.environ, JAX_NUM_CPU_DEVICES="2", JAX_PLATFORMS="cpu",
                XLA_FLAGS=(os.environ.get("XLA_FLAGS", "")
@@ -198,6 +216,10 @@ def test_test_trials_on_their_own_robots_match_across_device_counts():
     for name in cfgs:
         one, two = out[f"{name}/1"], out[f"{name}/2"]
         assert sum(one["test_falls"]) > 0, name  # the test robots were driven
+        if "frozen" in name:  # the frozen program ran
+            assert out[f"{name}/frozen_calls/2"] > 0, name
+        else:
+            assert out[f"{name}/frozen_calls/1"] == out[f"{name}/frozen_calls/2"] == 0
         for k in one:
             np.testing.assert_array_equal(np.asarray(one[k]), np.asarray(two[k]),
                                           err_msg=f"{name}: {k}")
