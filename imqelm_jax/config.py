@@ -117,7 +117,7 @@ class ProtocolConfig:
     # function of the run's key and config alone; the two differ in rare runs, because
     # the two programs round the action ELM's output differently in its last bit, which
     # turns the greedy force at a level's midpoint (docs/performance.md, session 16).
-    # "frozen" needs a learner that does nothing at a block's end (protocol.splits_tests)
+    # "frozen" needs a learner that does nothing at a block's end (config.validate says)
     test_program: str = "learning"
     # perturbations during training trials (robot only; issue 14's "noise and pushes during
     # training"), so that the learner meets the disturbances the robustness test applies

@@ -13,7 +13,9 @@ trial and every trial's length.
 Batching: :func:`make_runner` vmaps the unbatched :func:`_step` over runs and advances all
 runs in lock step, ``chunk_steps`` per jit call; a finished run is masked (its state stops
 changing). Because every random number of run i comes from ``fold_in(key_i, ...)`` on
-run i's own counters, run i's result does not depend on the batch it is in.
+run i's own counters, run i's result does not depend on the batch it is in. With
+``protocol.test_program`` "frozen" the test trials have a program of their own and
+:func:`run_batch` sorts the runs between the two programs after every chunk.
 """
 
 from __future__ import annotations
