@@ -660,7 +660,7 @@ def _observe_only(state: IMQELMState, obs, level, r_ex, next_obs, terminal, acti
 def blockwise(cfg: IMQELMConfig) -> bool:
     """Whether the learner works at a block's end (the window solver's :func:`store` and
     :func:`solve`); the recursive solver learns inside :func:`observe` alone, so a run's
-    steps depend on its own step count only (``protocol.splits_tests``)."""
+    steps depend on its own step count only (``protocol.test_program`` "frozen")."""
     return cfg.solver == "window"
 
 

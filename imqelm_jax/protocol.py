@@ -625,9 +625,12 @@ class Runner(NamedTuple):
 
     #: batch size -> a compile started in the background (:meth:`precompile`)
     pending: dict | None = None
-    #: the test trials' program (:func:`splits_tests`), a Runner of its own (its ``init``
-    #: None), or None: test trials run in the learning program
+    #: the test trials' program (``protocol.test_program`` "frozen"), a Runner of its own
+    #: (its ``init`` None), or None: test trials run in the learning program
     frozen: Any = None
+    #: with ``frozen``, the jitted per-device row moves between the two (:func:`_movers`),
+    #: built once, so that a plain ablation run in its twin's runner compiles none
+    movers: Any = None
 
     def is_ready(self, b: int) -> bool:
         """Whether the chunk for a batch of ``b`` runs (padded) is compiled, or its
@@ -711,15 +714,6 @@ def _devices(devices) -> list:
 PAD_MULTIPLE = 8
 
 
-def splits_tests(cfg: Config) -> bool:
-    """Whether :func:`run_batch` runs this config's test trials in a program of their own
-    (``protocol.test_program`` "frozen"; ``config.validate`` allows it where the learner
-    does nothing at a block's end or a chunk's start, so that a run's steps depend on its
-    own step count alone and it may wait out part of a chunk, and where no test step
-    falls in the training trace, whose diagnostics come from the learning update)."""
-    return cfg.protocol.test_program == "frozen"
-
-
 def _jit_chunk(body, devs):
     """``body(state, chunk_index)`` jitted, its state donated: on one device as it is, on
     several under ``shard_map`` (returns the chunk and its sharding, None on one)."""
@@ -756,10 +750,10 @@ def make_runner(cfg: Config, params=None, devices=None,
     :func:`run_batch`) is padded to a multiple of this many runs (:data:`PAD_MULTIPLE`,
     what makes results independent of the batch size; 1: no padding).
 
-    With ``protocol.test_program`` "frozen" (:func:`splits_tests`) the runner has a second,
-    frozen program for test trials (``Runner.frozen``), and :func:`run_batch` sorts the
-    runs between the two: a test step then costs about a robot step instead of a
-    learning step."""
+    With ``protocol.test_program`` "frozen" (``config.validate`` says where it is allowed)
+    the runner has a second, frozen program for test trials (``Runner.frozen``), and
+    :func:`run_batch` sorts the runs between the two: a test step then costs about a robot
+    step instead of a learning step."""
     validate(cfg)
     if not (isinstance(pad_multiple, int) and pad_multiple >= 1):
         raise ValueError(f"pad_multiple must be an integer >= 1 (got {pad_multiple!r})")
@@ -789,7 +783,7 @@ def make_runner(cfg: Config, params=None, devices=None,
         state = init_jit(keys, hyper)
         return jax.tree.map(lambda x: x[:n], state) if extra else state
 
-    split = splits_tests(cfg)
+    split = cfg.protocol.test_program == "frozen"
     # split, runs may wait out part of a chunk: their draws go by their own step counts
     mode = "learn" if split else "lockstep"
     chunk, sharding = _jit_chunk(lambda rs, i: _chunk(rs, i, cfg, params, agent_lib, mode),
@@ -801,7 +795,8 @@ def make_runner(cfg: Config, params=None, devices=None,
         frozen = Runner(init=None, chunk=fchunk, cfg=cfg, compiled={}, sharding=sharding,
                         pad_multiple=pad_multiple, pending={})
     return Runner(init=init, chunk=chunk, cfg=cfg, compiled={}, sharding=sharding,
-                  pad_multiple=pad_multiple, pending={}, frozen=frozen)
+                  pad_multiple=pad_multiple, pending={}, frozen=frozen,
+                  movers=_movers(sharding) if split else None)
 
 
 def _take(tree, idx):
@@ -948,7 +943,7 @@ def run_batch(
     return merged()
 
 
-def _movers(runner: Runner):
+def _movers(sharding):
     """Jitted ``take(state, rows)`` and ``put(state, rows, sub)`` of a working batch, each
     device moving rows of its own shard only (``rows`` (devices, k) indices into the
     device's shard, sharded like the runs; a row index past the shard puts nothing): a
@@ -959,9 +954,9 @@ def _movers(runner: Runner):
     def put(st, rows, sub):
         return jax.tree.map(lambda x, y: x.at[rows[0]].set(y, mode="drop"), st, sub)
 
-    if runner.sharding is None:
+    if sharding is None:
         return jax.jit(take), jax.jit(put, donate_argnums=0)
-    mesh, seeds = runner.sharding.mesh, jax.sharding.PartitionSpec("seeds")
+    mesh, seeds = sharding.mesh, jax.sharding.PartitionSpec("seeds")
     return (jax.jit(jax.shard_map(take, mesh=mesh, in_specs=(seeds, seeds), out_specs=seeds)),
             jax.jit(jax.shard_map(put, mesh=mesh, in_specs=(seeds, seeds, seeds),
                                   out_specs=seeds), donate_argnums=0))
@@ -989,7 +984,9 @@ def _run_split(runner: Runner, state: RunState, n_runs: int, i: int, on_chunk,
     m = n // n_dev  # each device's shard
     sizes = [n] + (compaction_sizes(runner, n, min_batch) if compact else [])
     frozen.precompile(state, n)
-    take, put = _movers(runner)
+    take, put = runner.movers
+    real = (lambda st: st) if n == n_runs else (  # noqa: E731  the padding cut off
+        lambda st: jax.tree.map(lambda x: x[:n_runs], st))
 
     def fit(count, r):
         """The smallest ready size whose per-device share holds ``count`` runs, or None."""
@@ -1052,8 +1049,8 @@ def _run_split(runner: Runner, state: RunState, n_runs: int, i: int, on_chunk,
             full = out if whole else put(full, rows_p, out)
         i += 1
         if on_chunk is not None:
-            on_chunk(full if n == n_runs else jax.tree.map(lambda x: x[:n_runs], full), i)
-    return full if n == n_runs else jax.tree.map(lambda x: x[:n_runs], full)
+            on_chunk(real(full), i)
+    return real(full)
 
 
 def summarize_runs(state: RunState, cfg: Config, dt: float) -> dict[str, np.ndarray]:

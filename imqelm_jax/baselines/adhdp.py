@@ -403,7 +403,7 @@ def observe(state: ADHDPState, obs, action, r_ex, next_obs, terminal, active,
 
 
 def blockwise(cfg: ADHDPConfig) -> bool:
-    """ADHDP learns online: nothing at a block's end (``protocol.splits_tests``)."""
+    """ADHDP learns online: nothing at a block's end (``protocol.test_program`` "frozen")."""
     del cfg
     return False
 

@@ -133,7 +133,7 @@ def observe(state: ASEState, obs, action, r_ex, next_obs, terminal, active, cfg:
 
 
 def blockwise(cfg: ASEConfig) -> bool:
-    """ASE/ACE learns online: nothing at a block's end (``protocol.splits_tests``)."""
+    """ASE/ACE learns online: nothing at a block's end (``protocol.test_program`` "frozen")."""
     del cfg
     return False
 
