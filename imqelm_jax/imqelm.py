@@ -43,6 +43,7 @@ from typing import ClassVar, NamedTuple
 import chex
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from imqelm_jax import elm, motivation
 from imqelm_jax.agent import StepInfo
@@ -449,13 +450,13 @@ def mean_level(u, sigma, cfg: IMQELMConfig):
     levels = _levels(cfg)
     if cfg.actor_noise == 0:
         return levels[_nearest(u, cfg)]
-    sigma = jnp.maximum(sigma, 1e-6)
-    order = jnp.argsort(levels)
-    lv = levels[order]
+    lv = np.sort(np.asarray(cfg.force_levels, np.float32))
     mids = 0.5 * (lv[1:] + lv[:-1])
-    cdf = jax.scipy.stats.norm.cdf((mids - u) / sigma)
-    edges = jnp.concatenate([jnp.zeros((1,)), cdf, jnp.ones((1,))])
-    return jnp.sum(lv * (edges[1:] - edges[:-1]))
+    # sum_i lv_i (Phi(m_i) - Phi(m_{i-1})) = lv_max - sum_j (lv_{j+1} - lv_j) Phi(m_j);
+    # Phi by one erf (no erfc branch): an absolute error of ~1e-7 is all a mean needs
+    z = (mids - u) * (np.float32(np.sqrt(0.5)) / jnp.maximum(sigma, 1e-6))
+    cdf = 0.5 + 0.5 * jax.lax.erf(z)
+    return lv[-1] - jnp.sum((lv[1:] - lv[:-1]) * cdf)
 
 
 def _value_force(q: elm.ELM, obs, abar, cfg: IMQELMConfig):
@@ -510,7 +511,7 @@ def f_stderr(p, h_s, cfg: IMQELMConfig):
     ``p`` the evaluation ELM's inverse (2k, 2k), ``h_s`` its features at s (k,)."""
     k = h_s.shape[-1]
     p_ff = p[k:, k:]
-    return cfg.f_scale * jnp.sqrt(jnp.maximum(h_s @ (p_ff @ h_s), 0.0))
+    return cfg.f_scale * jnp.sqrt(jnp.maximum(jnp.sum(h_s * jnp.sum(p_ff * h_s, axis=1)), 0.0))
 
 
 def _shrunk(f_s, cfg: IMQELMConfig, se=None):
@@ -579,12 +580,13 @@ def _learn(state: IMQELMState, obs, level, r_ex, next_obs, terminal, cfg: IMQELM
         r_eff = big_r + jnp.where(terminal, cfg.gamma * v_fall, 0.0)
         inv = state.q_rls.p / c_forget
         v = x_sa - cfg.gamma * x_next
-        iu = inv @ x_sa
-        vi = v @ inv
-        inv = inv - jnp.outer(iu, vi) / (1.0 + vi @ x_sa)
+        iu = jnp.sum(inv * x_sa[None, :], axis=1)
+        vi = jnp.sum(v[:, None] * inv, axis=0)
+        inv = inv - jnp.outer(iu, vi * (1.0 / (1.0 + jnp.sum(vi * x_sa))))
         b = c_forget * state.q_rls.beta[:, 0] + x_sa * r_eff
         q_rls = elm.RLSState(beta=b[:, None], p=inv)
-        q = state.q._replace(beta=q_beta(vec + cfg.kappa * (inv @ b - vec), k))
+        q = state.q._replace(beta=q_beta(vec + cfg.kappa * (jnp.sum(inv * b[None, :], axis=1)
+                                                             - vec), k))
 
     # the improved action at s_t, read off the updated evaluation ELM (eq. 8)
     # (the action ELM has not changed, so abar(s) is the one above: not computed again)
@@ -617,9 +619,10 @@ def observe(state: IMQELMState, obs, action, r_ex, next_obs, terminal, active,
     if cfg.mirror and cfg.learn:
         new, _ = _learn(new, -obs, -level, r_ex, -next_obs, terminal, cfg)
     v_next, h, big_r, td, u_now, a_star = diag
-    finite = (jnp.all(jnp.isfinite(new.q_rls.beta)) & jnp.all(jnp.isfinite(new.q_rls.p))
-              & jnp.all(jnp.isfinite(new.actor_rls.beta))
-              & jnp.all(jnp.isfinite(new.actor_rls.p)))
+    # a sum is finite iff every term is (a NaN or an infinity carries through; a sum that
+    # overflows counts as not finite too), and it reads each matrix once
+    finite = jnp.isfinite(sum(jnp.sum(a) for a in (new.q_rls.beta, new.q_rls.p,
+                                                    new.actor_rls.beta, new.actor_rls.p)))
     learned = finite & cfg.learn
     if cfg.commit_after:
         learned = learned & ~_committed(state, cfg)
