@@ -440,11 +440,14 @@ def _robust() -> Config:
     trial that falls is a fall of the run and training resumes, as with the paper
     preset's one test. The learner is the paper preset's (it trains on the nominal robot
     only); what changes is which of its controllers count as learned (issue 14; measured
-    in docs/robustness.md)."""
+    in docs/robustness.md). Its test trials, two thirds of a run's steps, are stepped by
+    their own program (``test_program`` "frozen": 1.4 times faster, docs/performance.md
+    session 16)."""
     from imqelm_jax import imqelm
 
     return Config(algo="im-q-elm", agent=imqelm.IMQELMConfig(),
-                  protocol=ProtocolConfig(test_trials=4, test_robots=ACCEPTANCE_ROBOTS))
+                  protocol=ProtocolConfig(test_trials=4, test_robots=ACCEPTANCE_ROBOTS,
+                                          test_program="frozen"))
 
 
 #: name -> a function building the preset (the algorithms' configs live in modules that

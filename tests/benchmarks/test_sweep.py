@@ -177,13 +177,15 @@ def test_robust_preset_tests_on_the_listed_robots_and_resumes(tmp_path, capsys):
     """``--preset robust``: the test robots are stored in results.json (lists in JSON) and
     a resume accepts the stored config as the same."""
     tiny = ["--seeds", "2", "--set", "protocol.max_failures=3", "--set",
-            "protocol.success_steps=100", "--set", "protocol.chunk_steps=128", "--quiet",
-            "--no-figures", "--no-frozen-eval", "--algos", "im-q-elm"]
+            "protocol.success_steps=100", "--set", "protocol.trace_steps=100", "--set",
+            "protocol.chunk_steps=128", "--quiet", "--no-figures", "--no-frozen-eval",
+            "--algos", "im-q-elm"]
     out = tmp_path / "robust"
     assert sweep.main(["--preset", "robust", "--out", str(out)] + tiny) == 0
     doc = json.loads((out / "results.json").read_text())
     proto = doc["configs"]["im-q-elm"]["protocol"]
     assert proto["test_trials"] == 4 and len(proto["test_robots"]) == 16
+    assert proto["test_program"] == "frozen"
     capsys.readouterr()
     assert sweep.main(["--resume", str(out), "--preset", "robust"] + tiny) == 0
     assert "other options" not in capsys.readouterr().err

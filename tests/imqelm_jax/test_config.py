@@ -169,7 +169,9 @@ def test_robust_preset_is_the_paper_learner_with_an_acceptance_test():
     robots = [robust.protocol.test_robots[i:i + 4] for i in range(0, 16, 4)]
     # the robot itself, then R -30 %, L -30 %, friction +30 % (m, L, R, friction)
     assert robots == [(1, 1, 1, 1), (1, 1, 0.7, 1), (1, 0.7, 1, 1), (1, 1, 1, 1.3)]
-    assert replace(robust.protocol, test_trials=1, test_robots=()) == paper.protocol
+    assert robust.protocol.test_program == "frozen"
+    assert replace(robust.protocol, test_trials=1, test_robots=(),
+                   test_program="learning") == paper.protocol
     # its ablation and its control are tested the same way
     for algo in ("q-elm", "random-search", "im-elm-ac-grad"):
         assert C.for_algo(robust, algo).protocol == robust.protocol
