@@ -807,6 +807,13 @@ def _put(tree, idx, sub):
     return jax.tree.map(lambda x, y: x.at[idx].set(y), tree, sub)
 
 
+# the lockstep compaction's moves of a whole state, each one program (a compile per working
+# batch size) instead of an eager op per field (the eager ops took 1.4 s a compaction and
+# 0.14 s a merge in a sweep's tail); the put writes the working batch's rows into the
+# whole batch in place
+_take_jit, _put_jit = jax.jit(_take), jax.jit(_put, donate_argnums=0)
+
+
 #: padding run j of a sharded batch has key ``fold_in(key_0, _PAD_FOLD - j)``: a derivation
 #: no real key (``fold_in(base, i)``) shares; it is never used, as padding runs start done
 _PAD_FOLD = 2**32 - 1
@@ -886,7 +893,8 @@ def run_batch(
     runs that are done from the start (with a sharded runner, :func:`make_runner` over
     several devices, then placed with ``runner.sharding``), and every working batch stays
     such a multiple; ``on_chunk`` and the result see the real runs only, in the order of
-    ``keys``."""
+    ``keys``. The state ``on_chunk`` is given is valid during the call: the batch is
+    updated in place after it, so a callback copies what it keeps."""
     state = runner.init(keys) if state is None else state
     n_runs = int(state.done.shape[0])
     sharding = runner.sharding
@@ -906,7 +914,10 @@ def run_batch(
     cur = state
 
     def merged():
-        out = cur if full is None else _put(full, idx, cur)
+        nonlocal full
+        out = cur
+        if full is not None:
+            out = full = _put_jit(full, idx, cur)
         if out.done.shape[0] != n_runs:
             out = jax.tree.map(lambda x: x[:n_runs], out)
         return out
@@ -926,9 +937,9 @@ def run_batch(
                 size //= 4
             size = runner.padded_size(size)
             if size < idx.size:
-                full = cur if full is None else _put(full, idx, cur)
+                full = cur if full is None else _put_jit(full, idx, cur)
                 idx = np.concatenate([active, idx[done][: size - active.size]])
-                cur = _take(full, idx)
+                cur = _take_jit(full, idx)
                 if sharding is not None:
                     cur = jax.device_put(cur, sharding)
         cur = runner.compile_for(cur)(cur, jnp.asarray(i, jnp.int32))
