@@ -112,6 +112,33 @@ def test_compaction_of_finished_runs_changes_no_result(small_cfg):
         np.testing.assert_array_equal(plain[k], packed[k])
 
 
+def test_compacted_batch_resumes_from_a_chunk_to_the_same_runs(small_cfg):
+    """After a compaction the whole batch ``on_chunk`` sees is merged in place from the
+    working batch: a copy of it taken in the tail is a checkpoint that run_batch resumes
+    to the uninterrupted result, and the finished runs in every chunk's state are the
+    final ones."""
+    small_cfg = replace(small_cfg, protocol=replace(small_cfg.protocol, max_failures=60))
+    runner = P.make_runner(small_cfg)
+    keys = _keys(list(range(30)))
+    kept, finished = {}, []
+
+    def on_chunk(st, i):
+        finished.append(jax.tree.map(np.asarray, (np.asarray(st.done), st.failures,
+                                                  st.trial_lengths)))
+        if len(runner.compiled) > 1 and "state" not in kept:  # the tail, compacted
+            kept["state"], kept["i"] = jax.tree.map(jnp.copy, st), i
+
+    whole = P.run_batch(runner, keys, min_batch=8, on_chunk=on_chunk)
+    assert "state" in kept and not bool(np.asarray(kept["state"].done).all())
+    resumed = P.run_batch(P.make_runner(small_cfg), keys, state=kept["state"],
+                          start_chunk=kept["i"], min_batch=8)
+    for a, b in zip(jax.tree.leaves(whole), jax.tree.leaves(resumed), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    for done, failures, lengths in finished:
+        np.testing.assert_array_equal(failures[done], np.asarray(whole.failures)[done])
+        np.testing.assert_array_equal(lengths[done], np.asarray(whole.trial_lengths)[done])
+
+
 def test_compaction_sizes_are_the_quarters_down_to_min_batch(small_cfg):
     runner = P.make_runner(small_cfg)
     assert P.compaction_sizes(runner, 256) == [64, 16]
