@@ -68,21 +68,30 @@ def activate(z: chex.Array, activation: str = "bipolar_sigmoid") -> chex.Array:
     raise ValueError(f"activation must be one of {ACTIVATIONS}, got {activation!r}")
 
 
-def features(elm: ELM, x: chex.Array, activation: str = "bipolar_sigmoid") -> chex.Array:
-    """Hidden features with a constant 1 appended: ``[g(x W + b), 1]``, shape ``(n_hidden + 1,)``.
+def vecmat(x: chex.Array, a: chex.Array) -> chex.Array:
+    """``x @ a`` for ``x`` (k,) and ``a`` (k, m), as a broadcast product summed over k rather
+    than a ``dot``: vmapped, one run's value does not depend on how many are batched beside
+    it, and XLA:CPU fuses it with the ops around it (a batched ``dot`` is a kernel of its
+    own and materialises its operands; docs/performance.md, session 17)."""
+    return jnp.sum(x[:, None] * a, axis=0)
 
-    Written as a broadcast multiply and sum rather than a ``dot`` so that the result of one
-    network does not depend on how many networks are batched beside it.
-    """
+
+def matvec(a: chex.Array, x: chex.Array) -> chex.Array:
+    """``a @ x`` for ``a`` (m, k) and ``x`` (k,), written as :func:`vecmat` is."""
+    return jnp.sum(a * x[None, :], axis=1)
+
+
+def features(elm: ELM, x: chex.Array, activation: str = "bipolar_sigmoid") -> chex.Array:
+    """Hidden features with a constant 1 appended: ``[g(x W + b), 1]``, shape ``(n_hidden + 1,)``
+    (the product by :func:`vecmat`)."""
     chex.assert_rank(x, 1)
-    z = jnp.sum(x[:, None] * elm.w, axis=0) + elm.b
+    z = vecmat(x, elm.w) + elm.b
     return jnp.concatenate([activate(z, activation), jnp.ones((1,), z.dtype)])
 
 
 def predict(elm: ELM, x: chex.Array, activation: str = "bipolar_sigmoid") -> chex.Array:
     """ELM output ``h(x) @ beta``, shape ``(n_out,)``."""
-    h = features(elm, x, activation)
-    return jnp.sum(h[:, None] * elm.beta, axis=0)
+    return vecmat(features(elm, x, activation), elm.beta)
 
 
 def solve(
@@ -155,11 +164,11 @@ def rls_update_one(
     """Rank-one RLS update for one sample ``h`` (k,), ``t`` (m,): the per-step online form,
     written without a linear solve."""
     p = state.p / forgetting
-    ph = jnp.sum(p * h[None, :], axis=1)
+    ph = matvec(p, h)
     denom = 1.0 + jnp.sum(h * ph)
     gain = ph / denom
     p = p - gain[:, None] * ph[None, :]
     p = 0.5 * (p + p.T)
-    err = t - jnp.sum(h[:, None] * state.beta, axis=0)
+    err = t - vecmat(h, state.beta)
     beta = state.beta + gain[:, None] * err[None, :]
     return RLSState(beta=beta, p=p)

@@ -511,7 +511,7 @@ def f_stderr(p, h_s, cfg: IMQELMConfig):
     ``p`` the evaluation ELM's inverse (2k, 2k), ``h_s`` its features at s (k,)."""
     k = h_s.shape[-1]
     p_ff = p[k:, k:]
-    return cfg.f_scale * jnp.sqrt(jnp.maximum(jnp.sum(h_s * jnp.sum(p_ff * h_s, axis=1)), 0.0))
+    return cfg.f_scale * jnp.sqrt(jnp.maximum(jnp.sum(h_s * elm.matvec(p_ff, h_s)), 0.0))
 
 
 def _shrunk(f_s, cfg: IMQELMConfig, se=None):
@@ -580,13 +580,11 @@ def _learn(state: IMQELMState, obs, level, r_ex, next_obs, terminal, cfg: IMQELM
         r_eff = big_r + jnp.where(terminal, cfg.gamma * v_fall, 0.0)
         inv = state.q_rls.p / c_forget
         v = x_sa - cfg.gamma * x_next
-        iu = jnp.sum(inv * x_sa[None, :], axis=1)
-        vi = jnp.sum(v[:, None] * inv, axis=0)
+        iu, vi = elm.matvec(inv, x_sa), elm.vecmat(v, inv)
         inv = inv - jnp.outer(iu, vi * (1.0 / (1.0 + jnp.sum(vi * x_sa))))
         b = c_forget * state.q_rls.beta[:, 0] + x_sa * r_eff
         q_rls = elm.RLSState(beta=b[:, None], p=inv)
-        q = state.q._replace(beta=q_beta(vec + cfg.kappa * (jnp.sum(inv * b[None, :], axis=1)
-                                                             - vec), k))
+        q = state.q._replace(beta=q_beta(vec + cfg.kappa * (elm.matvec(inv, b) - vec), k))
 
     # the improved action at s_t, read off the updated evaluation ELM (eq. 8)
     # (the action ELM has not changed, so abar(s) is the one above: not computed again)

@@ -814,6 +814,13 @@ def _put(tree, idx, sub):
 _take_jit, _put_jit = jax.jit(_take), jax.jit(_put, donate_argnums=0)
 
 
+def _real(state: RunState, n_runs: int) -> RunState:
+    """The batch's real runs: the padding :func:`_pad` appended cut off."""
+    if state.done.shape[0] == n_runs:
+        return state
+    return jax.tree.map(lambda x: x[:n_runs], state)
+
+
 #: padding run j of a sharded batch has key ``fold_in(key_0, _PAD_FOLD - j)``: a derivation
 #: no real key (``fold_in(base, i)``) shares; it is never used, as padding runs start done
 _PAD_FOLD = 2**32 - 1
@@ -918,9 +925,7 @@ def run_batch(
         out = cur
         if full is not None:
             out = full = _put_jit(full, idx, cur)
-        if out.done.shape[0] != n_runs:
-            out = jax.tree.map(lambda x: x[:n_runs], out)
-        return out
+        return _real(out, n_runs)
 
     while i < max_chunks:
         done = np.asarray(cur.done)
@@ -996,8 +1001,6 @@ def _run_split(runner: Runner, state: RunState, n_runs: int, i: int, on_chunk,
     sizes = [n] + (compaction_sizes(runner, n, min_batch) if compact else [])
     frozen.precompile(state, n)
     take, put = runner.movers
-    real = (lambda st: st) if n == n_runs else (  # noqa: E731  the padding cut off
-        lambda st: jax.tree.map(lambda x: x[:n_runs], st))
 
     def fit(count, r):
         """The smallest ready size whose per-device share holds ``count`` runs, or None."""
@@ -1060,8 +1063,8 @@ def _run_split(runner: Runner, state: RunState, n_runs: int, i: int, on_chunk,
             full = out if whole else put(full, rows_p, out)
         i += 1
         if on_chunk is not None:
-            on_chunk(real(full), i)
-    return real(full)
+            on_chunk(_real(full, n_runs), i)
+    return _real(full, n_runs)
 
 
 def summarize_runs(state: RunState, cfg: Config, dt: float) -> dict[str, np.ndarray]:
