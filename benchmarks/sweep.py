@@ -899,7 +899,9 @@ def save_runs(path: Path, state, per_run: dict, extra: dict | None = None) -> No
     arrays.update({k: np.asarray(v) for k, v in (extra or {}).items()})
     from imqelm_jax import outputs
 
-    outputs.savez(path, compressed=True, **arrays)
+    # uncompressed: the float traces shrink by a fifth compressed, at 30 times the time
+    # (2.6 s a file, 13 s of a default sweep)
+    outputs.savez(path, **arrays)
 
 
 #: the no-learning control every learner of a sweep is also compared with

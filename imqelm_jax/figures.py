@@ -130,11 +130,28 @@ def _train_channel(r: dict, name: str) -> np.ndarray:
     return tr
 
 
+def nan_percentiles(y: np.ndarray, q) -> np.ndarray:
+    """``np.nanpercentile(y, q, axis=0)`` (linear interpolation) for a (runs, T) array
+    whose every column has a finite value, by one sort: NumPy's takes a Python-level
+    pass per column once there is a NaN (8 s of a default sweep's figures)."""
+    ys = np.sort(y, axis=0)  # NaNs last
+    n = np.sum(np.isfinite(y), axis=0)
+    cols = np.arange(y.shape[1])
+    out = []
+    for p in np.atleast_1d(q):
+        pos = (n - 1) * (float(p) / 100.0)
+        lo = np.floor(pos).astype(int)
+        hi = np.minimum(lo + 1, n - 1)
+        frac = pos - lo
+        a, b = ys[lo, cols], ys[hi, cols]
+        out.append(a + (b - a) * frac)
+    return np.asarray(out)
+
+
 def _band(ax, t, y, color, label, q=(10, 90), alpha=0.25):
     ok = np.sum(np.isfinite(y), axis=0) > 0
     t, y = t[ok], y[:, ok]
-    med = np.nanmedian(y, axis=0)
-    lo, hi = np.nanpercentile(y, q, axis=0)
+    lo, med, hi = nan_percentiles(y, (q[0], 50, q[1]))
     ax.fill_between(t, lo, hi, color=color, alpha=alpha, lw=0,
                     label=f"{label}: {q[0]}-{q[1]} % of runs")
     ax.plot(t, med, color=color, lw=1.2, label=f"{label}: median")
@@ -301,11 +318,10 @@ def _make(plt, results: dict, runs: dict, out_dir: Path) -> list[str]:
         x = np.arange(1, tl.shape[1] + 1)[ok]
         y = tl[:, ok]
         c = _color(name, j)
-        ax.fill_between(x, *np.nanpercentile(y, (10, 90), axis=0), color=c, alpha=0.12,
-                        lw=0, label=f"{name}: 10-90 %")
-        ax.fill_between(x, *np.nanpercentile(y, (25, 75), axis=0), color=c, alpha=0.25,
-                        lw=0, label=f"{name}: 25-75 %")
-        ax.plot(x, np.nanmedian(y, axis=0), color=c, lw=1.3,
+        p10, p25, p50, p75, p90 = nan_percentiles(y, (10, 25, 50, 75, 90))
+        ax.fill_between(x, p10, p90, color=c, alpha=0.12, lw=0, label=f"{name}: 10-90 %")
+        ax.fill_between(x, p25, p75, color=c, alpha=0.25, lw=0, label=f"{name}: 25-75 %")
+        ax.plot(x, p50, color=c, lw=1.3,
                 label=f"{name}: median ({nseeds[name]} seeds)")
     ss = {_success_steps(results, n) for n in runs} - {None}
     for s in sorted(ss):

@@ -15,6 +15,7 @@ import errno
 import functools
 import json
 import os
+import re
 import sys
 import tempfile
 from pathlib import Path
@@ -103,9 +104,36 @@ def write_text(path, text: str) -> None:
         f.write(text)
 
 
+def _is_number(v) -> bool:
+    return v is None or isinstance(v, (bool, int, float))
+
+
+def dumps(obj, indent: int | None = 1, **dumps_kwargs) -> str:
+    """``json.dumps(obj, indent=indent, **dumps_kwargs)``, except that every list of
+    numbers is written on one line. The same JSON; and with an indent ``json`` encodes in
+    Python, not C: a sweep's results.json (per-run lists of 256) took 0.25 s a write that
+    way, 0.03 s this way."""
+    if indent is None:
+        return json.dumps(obj, **dumps_kwargs)
+    lists: list[str] = []
+
+    def mark(x):
+        if isinstance(x, dict):
+            return {k: mark(v) for k, v in x.items()}
+        if isinstance(x, (list, tuple)):
+            if x and all(map(_is_number, x)):
+                lists.append(json.dumps(list(x), **dumps_kwargs))
+                return f"\0{len(lists) - 1}\0"
+            return [mark(v) for v in x]
+        return x
+
+    text = json.dumps(mark(obj), indent=indent, **dumps_kwargs)
+    return re.sub(r'"\\u0000(\d+)\\u0000"', lambda m: lists[int(m.group(1))], text)
+
+
 def write_json(path, obj, indent: int | None = 1, **dumps_kwargs) -> None:
-    """``json.dumps(obj, indent=indent, **dumps_kwargs)`` to ``path``, atomically."""
-    write_text(path, json.dumps(obj, indent=indent, **dumps_kwargs))
+    """:func:`dumps` of ``obj`` to ``path``, atomically."""
+    write_text(path, dumps(obj, indent=indent, **dumps_kwargs))
 
 
 def savez(path, compressed: bool = False, **arrays) -> None:

@@ -271,15 +271,26 @@ def evaluate_batch(act: Callable, controllers, conditions: Condition, keys: chex
     """:func:`evaluate` over controllers (leading axis of every leaf of ``controllers``) x
     conditions (:func:`stack`) x trials (``keys``, shared by every controller and
     condition). Returns an Outcome of arrays shaped ``(controllers, conditions, trials)``.
-    Jit it with ``act`` and ``spec`` fixed (:func:`make_evaluator`)."""
+    Jit it with ``act`` and ``spec`` fixed (:func:`make_evaluator`).
+
+    One vmap over the flattened (controller, condition, trial) triples, not three nested
+    ones: batching a ``while_loop`` re-batches its body at every level, and three levels
+    took 2 to 3 s more to trace than one (the same results to the bit; the gathers of the
+    controller leaves a policy does not read are dead code to XLA)."""
+    n_c = jax.tree.leaves(controllers)[0].shape[0]
+    n_k = jax.tree.leaves(conditions)[0].shape[0]
+    n_t = keys.shape[0]
+    ci, ki, ti = (jnp.ravel(i) for i in jnp.meshgrid(
+        jnp.arange(n_c), jnp.arange(n_k), jnp.arange(n_t), indexing="ij"))
+
+    def rows(tree, idx):
+        return jax.tree.map(lambda x: x[idx], tree)
 
     def one(ctrl, cond, key):
         return evaluate(act, ctrl, cond, key, params, spec)
 
-    f = jax.vmap(one, in_axes=(None, None, 0))
-    f = jax.vmap(f, in_axes=(None, 0, None))
-    f = jax.vmap(f, in_axes=(0, None, None))
-    return f(controllers, conditions, keys)
+    out = jax.vmap(one)(rows(controllers, ci), rows(conditions, ki), keys[ti])
+    return jax.tree.map(lambda x: x.reshape(n_c, n_k, n_t, *x.shape[1:]), out)
 
 
 def make_evaluator(act: Callable, spec: Spec = DEFAULT_SPEC):

@@ -163,3 +163,14 @@ def test_errors(sweep_dir, tmp_path):
     (out / "results.json").write_text("{")
     with pytest.raises(F.FigureError, match="results.json: not valid JSON"):
         F.make_figures(out)
+
+
+def test_nan_percentiles_is_numpys():
+    rng = np.random.default_rng(0)
+    y = rng.normal(size=(37, 50))
+    y[rng.random(y.shape) < 0.4] = np.nan
+    y[1:, 3] = np.nan  # a column with one finite value
+    y[:, 7] = 2.0  # a constant one
+    q = (10, 25, 50, 75, 90)
+    np.testing.assert_allclose(F.nan_percentiles(y, q), np.nanpercentile(y, q, axis=0),
+                               rtol=1e-12, atol=1e-12)

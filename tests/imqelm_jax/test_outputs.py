@@ -58,3 +58,16 @@ def test_long_library_messages_are_cut_to_one_line():
     assert len(outputs.first_line(ValueError("x" * 1000))) == 300
     assert outputs.is_disk_full(RuntimeError("write failed: No space left on device"))
     assert not outputs.is_disk_full(RuntimeError("other"))
+
+
+def test_dumps_writes_lists_of_numbers_on_one_line_and_the_same_json():
+    import json
+
+    obj = {"a": [1, 2.5, None, True], "b": {"c": [[1, 2], [3, 4]], "d": []},
+           "e": "\u0000 0 \u0000", "f": [{"g": 1}], "h": (1, 2), "i": [1, "x"]}
+    text = outputs.dumps(obj)
+    assert json.loads(text) == json.loads(json.dumps(obj))
+    assert '"a": [1, 2.5, null, true]' in text and "[1, 2]," in text
+    assert outputs.dumps(obj, indent=None) == json.dumps(obj)
+    with pytest.raises(ValueError):
+        outputs.dumps({"v": [float("nan")]}, allow_nan=False)
