@@ -84,6 +84,30 @@ VARIANTS: dict[str, tuple[str, dict, dict]] = {
                            "the gradient step", {"agent.actor_target": "greedy"}, {}),
     "paper-bootstrap-max": ("eq. 5's max_a Q(s', a) as the bootstrap (not V under the "
                             "policy)", {"agent.bootstrap": "max"}, {}),
+    # the options screened on 96 seeds in sessions 9-16 (docs/learning.md), at 256
+    "paper-no-deadband": ("the action ELM follows all of F (actor_deadband 0, not 0.1 force "
+                          "levels; session 14)", {"agent.actor_deadband": 0.0}, {}),
+    "paper-noise-floor-0.1": ("exploration noise floor 0.1 of the force limit (not 0.3; "
+                              "session 15)", {"agent.min_noise": 0.1}, {}),
+    "paper-commit-1000": ("no exploration and no learning in a trial once it has lasted "
+                          "1000 steps (commit_after; session 10)",
+                          {"agent.commit_after": 1000}, {}),
+    "paper-noise-hold-4": ("each exploration noise draw held for 4 steps (session 16)",
+                           {"agent.noise_hold": 4}, {}),
+    "paper-actor-step-2": ("a* = u + 2 F, not u + F (session 16)", {"agent.actor_step": 2.0},
+                           {}),
+    "paper-critic-forgetting-0.998": ("the evaluation ELM's forgetting factor 0.998 (not "
+                                      "0.999; session 13)",
+                                      {"agent.critic_forgetting": 0.998}, {}),
+    "paper-stuck-800": ("re-drawn when the last 2 trials lie within 800 steps (not 200; "
+                        "session 11)", {"agent.stuck_diff": 800}, {}),
+    "paper-gamma-0.95": ("gamma 0.95 (a 20-step horizon, not the paper's 0.86; session 13)",
+                         {"agent.gamma": 0.95}, {}),
+    "paper-redraw-every-fall": ("both ELMs re-drawn after every fall, learning within a "
+                                "trial only (section 4.1 read literally; session 14)",
+                                _EVERY_FALL, {}),
+    "paper-actor-init-0.3": ("the action ELM's random output weights 0.3 (not 1; session 11)",
+                             {"agent.actor_init": 0.3}, {}),
     "control-no-learning": ("control: the paper preset without learning (output weights "
                             "keep their random draw; the re-draw rule alone)", _NO_LEARN, {}),
     "control-random-search": ("control: no learning, both ELMs re-drawn after every fall "
