@@ -723,6 +723,19 @@ def frozen_eval(cfg, agents, success, frozen: dict | None):
         return jax.jit(jax.vmap(settle, in_axes=(0, None, None, None)))
 
     settle_fn = rb.shared(("settle", steps), act, one, settle_program)
+    chatter = None
+    if frozen["chatter_trials"]:
+        spec = rb.Spec(steps=steps, push_interval=steps)
+        fn = rb.shared(("evaluate", spec), act, one, lambda pol: rb.make_evaluator(pol, spec))
+        keys = rb.trial_keys(frozen["chatter_seed"], frozen["chatter_trials"])
+        # the chatter trials in a thread of their own, so that their program compiles on
+        # the second core while the settle rollout's compiles here (the same programs)
+        from concurrent.futures import ThreadPoolExecutor
+
+        pool = ThreadPoolExecutor(max_workers=1)
+        chatter = pool.submit(lambda: jax.device_get(
+            fn(ctrl, rb.stack([rb.Condition()]), keys, params)))
+        pool.shutdown(wait=False)
     traces, k = jax.device_get(settle_fn(ctrl, s0, params, jnp.asarray(band, jnp.float32)))
     traces = jax.tree.map(lambda x: np.asarray(x)[:idx.size], traces)
     k = np.asarray(k)[:idx.size]
@@ -746,12 +759,8 @@ def frozen_eval(cfg, agents, success, frozen: dict | None):
                                        for c in SETTLE_TRACE], axis=-1),
              "settle_trace_channels": np.asarray(SETTLE_TRACE),
              "settle_trace_run": np.asarray(int(idx[j]))}
-    if frozen["chatter_trials"]:
-        spec = rb.Spec(steps=steps, push_interval=steps)
-        fn = rb.shared(("evaluate", spec), act, one, lambda pol: rb.make_evaluator(pol, spec))
-        keys = rb.trial_keys(frozen["chatter_seed"], frozen["chatter_trials"])
-        out = jax.device_get(fn(ctrl, rb.stack([rb.Condition()]), keys, params))
-        out = jax.tree.map(lambda x: np.asarray(x)[:idx.size], out)
+    if chatter is not None:
+        out = jax.tree.map(lambda x: np.asarray(x)[:idx.size], chatter.result())
         bal = np.asarray(out.success)[:, 0, :]
         for name in ("rms_theta_dot", "rms_force_change"):
             v = np.where(bal, np.asarray(getattr(out, name))[:, 0, :], np.nan)
