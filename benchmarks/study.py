@@ -43,6 +43,10 @@ _PREVIOUS = {"agent.force_levels": "-1,1", "agent.actor_obs_scale": "",
              "agent.stuck_history": 3, "agent.stuck_diff": 100, "agent.xi": 2.0}
 _EVERY_FALL = {"agent.reinit_when_stuck": True, "agent.stuck_diff": 1_000_000,
                "agent.stuck_max_len": 1_000_000_000}
+#: session 18's combination of the one-knob changes with the fewest falls (not a preset:
+#: its evaluation ELM nearly blind to x costs robustness, docs/learning.md session 13)
+_FEWEST_FALLS = {"agent.stuck_diff": 800, "agent.obs_scale": "0.025,0.25,10,0.25",
+                 "agent.actor_init": 0.3, "agent.actor_step": 2.0}
 VARIANTS: dict[str, tuple[str, dict, dict]] = {
     "paper": ("the paper preset: IM-Q-ELM solved in closed form (action ELM Net(4,8,1) at "
               "its own input scale, evaluation ELM Net(5,8,2) Q = V + (a - abar) F, fixed "
@@ -108,6 +112,11 @@ VARIANTS: dict[str, tuple[str, dict, dict]] = {
                                 _EVERY_FALL, {}),
     "paper-actor-init-0.3": ("the action ELM's random output weights 0.3 (not 1; session 11)",
                              {"agent.actor_init": 0.3}, {}),
+    "paper-fewest-falls": ("the four one-knob changes with the fewest falls at 256 seeds "
+                           "together (session 18): re-drawn when the last 2 trials lie "
+                           "within 800 steps, the evaluation ELM's x scaled by 10 m, the "
+                           "action ELM's output weights drawn from U[-0.3, 0.3], a* = u + 2 F",
+                           _FEWEST_FALLS, {}),
     "control-no-learning": ("control: the paper preset without learning (output weights "
                             "keep their random draw; the re-draw rule alone)", _NO_LEARN, {}),
     "control-random-search": ("control: no learning, both ELMs re-drawn after every fall "
