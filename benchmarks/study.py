@@ -44,7 +44,7 @@ _PREVIOUS = {"agent.force_levels": "-1,1", "agent.actor_obs_scale": "",
 _EVERY_FALL = {"agent.reinit_when_stuck": True, "agent.stuck_diff": 1_000_000,
                "agent.stuck_max_len": 1_000_000_000}
 #: session 18's combination of the one-knob changes with the fewest falls (not a preset:
-#: its evaluation ELM nearly blind to x costs robustness, docs/learning.md session 13)
+#: its frozen controllers are less robust, docs/learning.md and docs/robustness.md, session 18)
 _FEWEST_FALLS = {"agent.stuck_diff": 800, "agent.obs_scale": "0.025,0.25,10,0.25",
                  "agent.actor_init": 0.3, "agent.actor_step": 2.0}
 VARIANTS: dict[str, tuple[str, dict, dict]] = {

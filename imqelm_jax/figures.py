@@ -133,7 +133,8 @@ def _train_channel(r: dict, name: str) -> np.ndarray:
 def nan_percentiles(y: np.ndarray, q) -> np.ndarray:
     """``np.nanpercentile(y, q, axis=0)`` (linear interpolation) for a (runs, T) array
     whose every column has a finite value, by one sort: NumPy's takes a Python-level
-    pass per column once there is a NaN (8 s of a default sweep's figures)."""
+    pass per column once there is a NaN (the figures of a default sweep took 12.3 s with
+    it, 7.6 s with this)."""
     ys = np.sort(y, axis=0)  # NaNs last
     n = np.sum(np.isfinite(y), axis=0)
     cols = np.arange(y.shape[1])

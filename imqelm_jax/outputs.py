@@ -110,9 +110,9 @@ def _is_number(v) -> bool:
 
 def dumps(obj, indent: int | None = 1, **dumps_kwargs) -> str:
     """``json.dumps(obj, indent=indent, **dumps_kwargs)``, except that every list of
-    numbers is written on one line. The same JSON; and with an indent ``json`` encodes in
-    Python, not C: a sweep's results.json (per-run lists of 256) took 0.25 s a write that
-    way, 0.03 s this way."""
+    numbers is written on one line (by the C encoder). The same JSON; with an indent
+    ``json`` encodes everything in Python: a default sweep's results.json (per-run lists
+    of 256) took 0.23 s a write that way, 0.11 s this way."""
     if indent is None:
         return json.dumps(obj, **dumps_kwargs)
     lists: list[str] = []
