@@ -16,6 +16,7 @@ it changes nothing. On a GPU host it only sizes the (unused) CPU backend.
 from __future__ import annotations
 
 import os
+import warnings
 
 #: below this many runs per device, splitting a batch over more devices is not worth its
 #: padding (each device's batch is padded to ``protocol.PAD_MULTIPLE`` runs)
@@ -69,3 +70,68 @@ def use_host_cores(n_runs: int | None = None, requested: int | None = None) -> i
         except RuntimeError:  # the backends started after all
             return None
     return n
+
+
+#: XLA:CPU (jaxlib 0.9) hands some reductions to the YNNPACK / XNNPACK libraries once an
+#: array is large enough: the vmapped ``jnp.sum`` of the closed-form learner's
+#: ``[B, 18, 18]`` matrices at B = 128 a device, not at 8 or 32. The library sums in
+#: another order, and its presence changes how XLA fuses the ops around it, so one update
+#: rounded differently at batch 256 than at 64, and the closed loop turned the last bit
+#: into another run (session 19: 24 of 64 ``q-elm`` runs of the default sweep fell a
+#: different number of times in a batch of 64 than in the batch of 256). Off, every op is
+#: XLA's own code at every batch size, and run i is bit-identical in any batch
+#: (tests/imqelm_jax/test_protocol.py); the default sweep's speed did not change.
+CODEGEN_FLAGS = (
+    "--xla_cpu_experimental_ynn_fusion_type="
+    "-reduce,-individual_dot,-dot,-eltwise,-individual_convolution",
+    "--xla_cpu_use_xnnpack=false",
+)
+
+
+def pin_codegen() -> bool:
+    """Adds :data:`CODEGEN_FLAGS` to ``XLA_FLAGS`` (each one the user has not set), if the
+    backends have not started: XLA reads the variable once, when they start. Importing
+    ``imqelm_jax`` calls it. Returns whether the flags are in ``XLA_FLAGS`` now."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    missing = [f for f in CODEGEN_FLAGS if f.split("=")[0] not in flags]
+    if missing and not backends_started():
+        os.environ["XLA_FLAGS"] = " ".join([flags, *missing]).strip()
+        missing = []
+    return not missing
+
+
+_PINNED = None
+
+
+def codegen_is_pinned() -> bool:
+    """Whether this process's CPU compiler leaves the library fusions out, asked of the
+    compiler itself (a sum of the size that the libraries take, compiled once): False when
+    JAX started before ``imqelm_jax`` was imported and ``XLA_FLAGS`` lacked
+    :data:`CODEGEN_FLAGS`, or the user set them otherwise."""
+    global _PINNED
+    if _PINNED is None:
+        import jax
+        import jax.numpy as jnp
+
+        cpu = jax.devices("cpu")[0]
+        x = jax.ShapeDtypeStruct((256, 18, 18), jnp.float32,
+                                 sharding=jax.sharding.SingleDeviceSharding(cpu))
+        text = jax.jit(jax.vmap(jnp.sum)).lower(x).compile().as_text()
+        _PINNED = not any(k in text for k in ("__ynn_fusion", "__xnn_fusion"))
+    return _PINNED
+
+
+def warn_if_unpinned() -> None:
+    """A warning (once a process) where :func:`codegen_is_pinned` is False: run i's result
+    may then depend on the size of the batch it is in."""
+    global _WARNED
+    if not _WARNED and not codegen_is_pinned():
+        _WARNED = True
+        warnings.warn(
+            "XLA:CPU hands large reductions to YNNPACK/XNNPACK in this process (JAX started "
+            "before imqelm_jax was imported): a run's result can then depend on its batch "
+            "size. Import imqelm_jax first, or start Python with XLA_FLAGS='"
+            + " ".join(CODEGEN_FLAGS) + "'.", RuntimeWarning, stacklevel=3)
+
+
+_WARNED = False

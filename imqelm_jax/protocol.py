@@ -30,7 +30,7 @@ import numpy as np
 
 import envs
 from envs import twip
-from imqelm_jax import algorithms, fast_prng
+from imqelm_jax import algorithms, fast_prng, host
 from imqelm_jax.agent import StepInfo
 from imqelm_jax.config import Config, validate
 
@@ -710,7 +710,9 @@ def _devices(devices) -> list:
 #: a different run. With every batch a multiple of 8 (and nothing of a finished run
 #: touched), run i's result is bit-identical whatever the batch size, its position in
 #: the batch and the device count (tests/imqelm_jax/test_sharding.py,
-#: test_protocol.py). Padding runs start done, so they cost masked lanes only.
+#: test_protocol.py). Padding runs start done, so they cost masked lanes only. At large
+#: batches XLA:CPU would also hand reductions to YNNPACK, which sums in another order:
+#: importing ``imqelm_jax`` turns that off (``host.CODEGEN_FLAGS``).
 PAD_MULTIPLE = 8
 
 
@@ -755,6 +757,7 @@ def make_runner(cfg: Config, params=None, devices=None,
     :func:`run_batch` sorts the runs between the two: a test step then costs about a robot
     step instead of a learning step."""
     validate(cfg)
+    host.warn_if_unpinned()
     if not (isinstance(pad_multiple, int) and pad_multiple >= 1):
         raise ValueError(f"pad_multiple must be an integer >= 1 (got {pad_multiple!r})")
     _, default = env_params(cfg)

@@ -79,3 +79,36 @@ def test_a_late_call_is_refused_even_unseen(monkeypatch):
     monkeypatch.setattr(host, "available_cores", lambda: 4)
     assert host.use_host_cores(256) is None
     assert jax.local_device_count() == 1
+
+
+def test_pin_codegen_adds_the_flags_the_user_left_out(monkeypatch):
+    monkeypatch.setattr(host, "backends_started", lambda: False)
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_use_xnnpack=true --xla_dump_to=/tmp/x")
+    assert host.pin_codegen()
+    flags = host.os.environ["XLA_FLAGS"].split()
+    # the user's xnnpack choice is kept, the other flag added once
+    assert "--xla_cpu_use_xnnpack=true" in flags and "--xla_cpu_use_xnnpack=false" not in flags
+    assert flags.count(host.CODEGEN_FLAGS[0]) == 1 and "--xla_dump_to=/tmp/x" in flags
+    assert host.pin_codegen() and host.os.environ["XLA_FLAGS"].split() == flags
+    # too late: nothing changes, and it says so
+    monkeypatch.setattr(host, "backends_started", lambda: True)
+    monkeypatch.setenv("XLA_FLAGS", "")
+    assert not host.pin_codegen() and host.os.environ["XLA_FLAGS"] == ""
+
+
+def test_this_process_is_pinned_and_a_late_import_warns(unpinned_env):
+    assert host.codegen_is_pinned()  # conftest imports nothing of JAX before imqelm_jax
+    late = textwrap.dedent("""
+        import warnings
+        import jax.numpy as jnp
+        jnp.ones(3).sum()  # JAX starts before imqelm_jax is imported
+        from imqelm_jax import host
+        with warnings.catch_warnings(record=True) as w:
+            warnings.simplefilter("always")
+            host.warn_if_unpinned()
+        print("RESULT", host.codegen_is_pinned(), any("YNNPACK" in str(x.message) for x in w))
+    """)
+    proc = subprocess.run([sys.executable, "-c", late], cwd=ROOT, env=unpinned_env(),
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.split("RESULT")[-1].split() == ["False", "True"]

@@ -42,6 +42,27 @@ def test_run_result_does_not_depend_on_batch_size_or_position(small_cfg):
         _assert_same_runs(ref, [pos[i] for i in idx], st, list(range(len(idx))))
 
 
+def test_run_result_does_not_depend_on_batch_size_at_library_sizes():
+    # at 128 runs a device XLA:CPU would hand the learner's reductions to YNNPACK, which sums
+    # in another order (host.CODEGEN_FLAGS): without the pin, 8 of these 8 rows differed
+    # after 64 steps. The paper preset's learner, batch 256 against batch 8, bit for bit.
+    from imqelm_jax import host
+
+    assert host.codegen_is_pinned()
+    cfg = C.for_algo(C.preset("paper"), "im-q-elm")
+    cfg = replace(cfg, protocol=replace(cfg.protocol, chunk_steps=64))
+    runner = P.make_runner(cfg)
+    keys = _keys(range(256))
+    out = []
+    for n in (8, 256):
+        st = runner.init(keys[:n])
+        st = runner.chunk(st, jnp.asarray(0, jnp.int32))
+        out.append(_rows(st, list(range(8))))
+    assert float(np.abs(np.asarray(st.agent.q.beta)).sum()) > 0  # something was learned
+    for a, b in zip(*out, strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
 def test_unpadded_runner_changes_nothing_else(small_cfg):
     runner = P.make_runner(small_cfg, pad_multiple=1)
     st = P.run_batch(runner, _keys([2, 0, 1]))
