@@ -438,16 +438,28 @@ def _robust() -> Config:
     15000-step test trial on the robot and on each of three robots at the tolerances
     (``protocol.test_robots`` = :data:`ACCEPTANCE_ROBOTS`, ``test_trials`` 4): a test
     trial that falls is a fall of the run and training resumes, as with the paper
-    preset's one test. The learner is the paper preset's (it trains on the nominal robot
-    only); what changes is which of its controllers count as learned (issue 14; measured
-    in docs/robustness.md). Its test trials, two thirds of a run's steps, are stepped by
-    their own program (``test_program`` "frozen": 1.4 times faster, docs/performance.md
-    session 16)."""
+    preset's one test (issue 14; measured in docs/robustness.md). The learner trains on
+    the nominal robot only; it is the paper preset's with :data:`ROBUST_AGENT`'s four
+    changes (session 19: with the test they cost no bar, and they take the median falls
+    from 19 to 15.5 on the default seeds and the held-out success over 99 %). Its test
+    trials, two thirds of a run's steps, are stepped by their own program
+    (``test_program`` "frozen": 1.4 times faster, docs/performance.md session 16)."""
     from imqelm_jax import imqelm
 
-    return Config(algo="im-q-elm", agent=imqelm.IMQELMConfig(),
+    return Config(algo="im-q-elm", agent=imqelm.IMQELMConfig(**ROBUST_AGENT),
                   protocol=ProtocolConfig(test_trials=4, test_robots=ACCEPTANCE_ROBOTS,
                                           test_program="frozen"))
+
+
+#: the robust preset's changes to the paper preset's learner: the study's four one-knob
+#: changes with the fewest falls (``benchmarks.study`` "paper-fewest-falls", session 18):
+#: a re-draw when the last 2 trials lie within 800 steps (not 200), the evaluation ELM's x
+#: scaled by 10 m (nearly blind to it), the action ELM's output weights drawn from
+#: U[-0.3, 0.3], a* = u + 2 F. Under the paper preset they cost frozen robustness
+#: (docs/learning.md); under the acceptance test the fragile controllers are refused, and
+#: on 1024 held-out seeds every bar of issue 14 held (docs/robustness.md, session 19).
+ROBUST_AGENT = dict(stuck_diff=800, obs_scale=(0.025, 0.25, 10.0, 0.25), actor_init=0.3,
+                    actor_step=2.0)
 
 
 #: name -> a function building the preset (the algorithms' configs live in modules that

@@ -164,7 +164,13 @@ def test_listed_test_robots_are_validated_and_round_trip():
 
 def test_robust_preset_is_the_paper_learner_with_an_acceptance_test():
     robust, paper = C.validate(C.preset("robust")), C.preset("paper")
-    assert (robust.algo, robust.env, robust.agent) == (paper.algo, paper.env, paper.agent)
+    assert (robust.algo, robust.env) == (paper.algo, paper.env)
+    # the paper preset's learner with the study's fewest-falls changes, and nothing else
+    assert robust.agent == replace(paper.agent, **C.ROBUST_AGENT)
+    assert robust.agent != paper.agent
+    from benchmarks.study import _FEWEST_FALLS
+
+    assert C.validate(C.with_overrides(paper, _FEWEST_FALLS)).agent == robust.agent
     assert robust.protocol.test_trials == 4
     robots = [robust.protocol.test_robots[i:i + 4] for i in range(0, 16, 4)]
     # the robot itself, then R -30 %, L -30 %, friction +30 % (m, L, R, friction)
