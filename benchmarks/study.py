@@ -43,8 +43,9 @@ _PREVIOUS = {"agent.force_levels": "-1,1", "agent.actor_obs_scale": "",
              "agent.stuck_history": 3, "agent.stuck_diff": 100, "agent.xi": 2.0}
 _EVERY_FALL = {"agent.reinit_when_stuck": True, "agent.stuck_diff": 1_000_000,
                "agent.stuck_max_len": 1_000_000_000}
-#: session 18's combination of the one-knob changes with the fewest falls (not a preset:
-#: its frozen controllers are less robust, docs/learning.md and docs/robustness.md, session 18)
+#: session 18's combination of the one-knob changes with the fewest falls: the robust
+#: preset's learner since session 19 (``config.ROBUST_AGENT``), not the paper preset's (under
+#: the paper preset's one test its frozen controllers are less robust, docs/learning.md)
 _FEWEST_FALLS = {"agent.stuck_diff": 800, "agent.obs_scale": "0.025,0.25,10,0.25",
                  "agent.actor_init": 0.3, "agent.actor_step": 2.0}
 VARIANTS: dict[str, tuple[str, dict, dict]] = {
