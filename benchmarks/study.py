@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from imqelm_jax import outputs
+from imqelm_jax.config import ROBUST_AGENT
 
 # name -> (what it is, config overrides, env overrides). Each variant overrides one preset
 # (VARIANT_PRESET; the "paper" preset where not listed) and runs as that preset's
@@ -44,10 +45,11 @@ _PREVIOUS = {"agent.force_levels": "-1,1", "agent.actor_obs_scale": "",
 _EVERY_FALL = {"agent.reinit_when_stuck": True, "agent.stuck_diff": 1_000_000,
                "agent.stuck_max_len": 1_000_000_000}
 #: session 18's combination of the one-knob changes with the fewest falls: the robust
-#: preset's learner since session 19 (``config.ROBUST_AGENT``), not the paper preset's (under
-#: the paper preset's one test its frozen controllers are less robust, docs/learning.md)
-_FEWEST_FALLS = {"agent.stuck_diff": 800, "agent.obs_scale": "0.025,0.25,10,0.25",
-                 "agent.actor_init": 0.3, "agent.actor_step": 2.0}
+#: preset's learner since session 19 (``config.ROBUST_AGENT``, written here as overrides),
+#: not the paper preset's (under the paper preset's one test its frozen controllers are
+#: less robust, docs/learning.md)
+_FEWEST_FALLS = {f"agent.{k}": ",".join(map(str, v)) if isinstance(v, tuple) else v
+                 for k, v in ROBUST_AGENT.items()}
 VARIANTS: dict[str, tuple[str, dict, dict]] = {
     "paper": ("the paper preset: IM-Q-ELM solved in closed form (action ELM Net(4,8,1) at "
               "its own input scale, evaluation ELM Net(5,8,2) Q = V + (a - abar) F, fixed "

@@ -100,7 +100,8 @@ def pin_codegen() -> bool:
     return not missing
 
 
-_PINNED = None
+_PINNED = None  # codegen_is_pinned's answer, once asked
+_WARNED = False  # warn_if_unpinned has warned
 
 
 def codegen_is_pinned() -> bool:
@@ -133,5 +134,3 @@ def warn_if_unpinned() -> None:
             "size. Import imqelm_jax first, or start Python with XLA_FLAGS='"
             + " ".join(CODEGEN_FLAGS) + "'.", RuntimeWarning, stacklevel=3)
 
-
-_WARNED = False
