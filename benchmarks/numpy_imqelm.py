@@ -131,6 +131,7 @@ class Agent:
         self.q_p = np.eye(2 * k) / ridge  # LSTD's A^-1 (RLS: P)
         self.a_beta = np.asarray(hidden.beta_a, np.float64).copy()
         self.a_p = np.eye(k) / ridge
+        self.z = np.zeros((2, 2 * k))  # LSTD(lambda)'s traces: transition, mirror
 
     # --- the nets
     def actor_features(self, obs: np.ndarray) -> np.ndarray:
@@ -177,8 +178,10 @@ class Agent:
         return float(self.levels[np.argmin(np.abs(self.levels - out))])
 
     # --- steps 4 to 7: the learning update
-    def learn(self, obs, level: float, r_ex: float, next_obs, terminal: bool) -> None:
-        """One update of each ELM for ``(s, a, r, s')`` (``imqelm._learn``)."""
+    def learn(self, obs, level: float, r_ex: float, next_obs, terminal: bool,
+              side: int = 0) -> None:
+        """One update of each ELM for ``(s, a, r, s')`` (``imqelm._learn``; ``side`` the
+        trace: 0 the transition's, 1 its mirror's)."""
         c, k = self.cfg, self.k
         vec = self.q_vec
         abar = self.mean_level(float(self.actor_features(obs) @ self.a_beta))
@@ -202,10 +205,12 @@ class Agent:
             r_eff = big_r + (c.gamma * self.v_fall if terminal else 0.0)
             inv = self.q_p / lam
             v = x_sa - c.gamma * x_next
-            iu = inv @ x_sa
+            z = c.gamma * c.critic_lambda * self.z[side] + x_sa  # LSTD(lambda)'s trace
+            iu = inv @ z
             vi = v @ inv
-            q_p = inv - np.outer(iu, vi) / (1.0 + vi @ x_sa)
-            q_b = lam * self.q_b + x_sa * r_eff
+            q_p = inv - np.outer(iu, vi) / (1.0 + vi @ z)
+            q_b = lam * self.q_b + z * r_eff
+            self.z[side] = 0.0 if terminal else z
             q_vec = vec + c.kappa * (q_p @ q_b - vec)
 
         # the improved action at s, read off the updated evaluation ELM (eq. 8)
@@ -236,16 +241,16 @@ class Agent:
         """``imqelm.observe``: the update, then (``mirror``) the mirrored transition's on
         the updated weights; dropped whole when anything came out non-finite."""
         if self.cfg.learn and not self.committed:
-            saved = (self.q_vec, self.q_p, self.q_b, self.a_beta, self.a_p)
+            saved = (self.q_vec, self.q_p, self.q_b, self.a_beta, self.a_p, self.z.copy())
             level = float(self.levels[action])
             with np.errstate(all="ignore"):  # a blow-up is dropped below
                 self.learn(obs, level, r_ex, next_obs, terminal)
                 if self.cfg.mirror:
-                    self.learn(-obs, -level, r_ex, -next_obs, terminal)
+                    self.learn(-obs, -level, r_ex, -next_obs, terminal, side=1)
             if not all(np.all(np.isfinite(a)) for a in (self.q_b if self.cfg.critic == "lstd"
                                                         else self.q_vec, self.q_p,
                                                         self.a_beta, self.a_p)):
-                self.q_vec, self.q_p, self.q_b, self.a_beta, self.a_p = saved
+                self.q_vec, self.q_p, self.q_b, self.a_beta, self.a_p, self.z = saved
         self.trial_t += 1
         self.t += 1
         if self.cfg.keep_after and self.trial_t == self.cfg.keep_after:
@@ -256,6 +261,7 @@ class Agent:
         self.lengths = np.append(self.lengths[1:], self.trial_t)
         self.trial_t = 0
         self.sigma = max(self.sigma * c.noise_decay, c.min_noise)
+        self.z = np.zeros_like(self.z)  # a trace lives within its trial
         if c.reinit_when_stuck and np.all(np.abs(np.diff(self.lengths)) <= c.stuck_diff):
             hidden = draw(self.rng, c)  # drawn either way, as imqelm.redraw splits its key
             if self.kept is None:

@@ -144,6 +144,13 @@ class IMQELMConfig:
     # "rls": regression on the eq. 7 targets (recursive least squares); "lstd": the
     # fixed point of the eq. 4 backup over the samples (recursive LSTD, Bradtke & Barto 1996)
     critic: str = "lstd"
+    # LSTD(lambda)'s trace decay (Boyan 1999; 0: the one-step LSTD of eq. 4): the update
+    # regresses on the eligibility trace z_t = gamma lambda z_(t-1) + phi_t instead of
+    # phi_t, so that a force's effect on the TD errors of the steps after it reaches its F
+    # (at T = 0.01 s one step's action gap is O(T), Baird 1994), and an 8-unit V's error
+    # in the state reached weighs less on the fit. The trace restarts with each trial
+    # and each draw; the mirrored transitions keep a trace of their own. LSTD only.
+    critic_lambda: float = 0.0
     actor_forgetting: float = 0.999
     # forgetting is suspended at a step where the inverse's trace exceeds cap times its
     # prior's (P_0 = I / ridge; 0: always forget). With forgetting below 1 and inputs that
@@ -261,6 +268,11 @@ def validate(cfg: IMQELMConfig, prefix: str = "agent.") -> IMQELMConfig:
     _check_number(p + "critic_forgetting", cfg.critic_forgetting, 0.0, 1.0, lo_open=True)
     _check_number(p + "actor_forgetting", cfg.actor_forgetting, 0.0, 1.0, lo_open=True)
     _check_choice(p + "critic", cfg.critic, ("rls", "lstd"))
+    _check_number(p + "critic_lambda", cfg.critic_lambda, 0.0, 1.0)
+    if cfg.critic_lambda and (cfg.critic != "lstd" or cfg.solver != "recursive"):
+        raise ConfigError(f"{p}critic_lambda must be 0 unless {p}critic is 'lstd' and "
+                          f"{p}solver 'recursive' (the trace is LSTD(lambda)'s); got "
+                          f"{cfg.critic_lambda!r}")
     _check_number(p + "critic_trace_cap", cfg.critic_trace_cap, 0.0, 1e6)
     _check_number(p + "actor_trace_cap", cfg.actor_trace_cap, 0.0, 1e6)
     _check_choice(p + "actor_target", cfg.actor_target, ("gradient", "greedy"))
@@ -310,6 +322,9 @@ class IMQELMState(NamedTuple):
     key: chex.PRNGKey  # for the re-draws
     buf: Window | None = None  # the replay window (solver "window" only)
     kept: Kept | None = None  # the ELMs kept from a long trial (keep_after > 0 only)
+    # (2, 2(n + 1)) LSTD(lambda)'s eligibility traces, of the transitions and of their
+    # mirrors (critic_lambda > 0 only)
+    trace: chex.Array | None = None
 
 
 class Kept(NamedTuple):
@@ -367,7 +382,14 @@ def init(key: chex.PRNGKey, cfg: IMQELMConfig) -> IMQELMState:
                        lengths=jnp.zeros((cfg.stuck_history,), jnp.int32), key=kr,
                        buf=_window(cfg) if cfg.solver == "window" else None,
                        kept=Kept(q, actor, q_rls, a_rls, jnp.zeros((), bool))
-                       if cfg.keep_after else None)
+                       if cfg.keep_after else None,
+                       trace=_no_trace(cfg))
+
+
+def _no_trace(cfg: IMQELMConfig):
+    if not cfg.critic_lambda:
+        return None
+    return jnp.zeros((2, 2 * (cfg.n_hidden + 1)), jnp.float32)
 
 
 # ------------------------------------------------------------------ evaluation and policy
@@ -539,11 +561,13 @@ def _improved(u_now, f_s, abar, cfg: IMQELMConfig, se=None):
     return jnp.clip(a_star, -cfg.actor_clip, cfg.actor_clip)
 
 
-def _learn(state: IMQELMState, obs, level, r_ex, next_obs, terminal, cfg: IMQELMConfig):
+def _learn(state: IMQELMState, obs, level, r_ex, next_obs, terminal, cfg: IMQELMConfig,
+           side: int = 0):
     """One recursive closed-form solve of each ELM for the transition ``(s, a, r, s')``
     (``level`` the applied force level). Returns the updated state (learned parts only)
     and the diagnostics (V(t), H, R, the TD error, u(s), a*(s)); with ``learn`` off, the
-    state as it is and the diagnostics of the ELMs as they are."""
+    state as it is and the diagnostics of the ELMs as they are. ``side`` picks the
+    eligibility trace (0: the transition, 1: its mirror; ``critic_lambda`` > 0)."""
     levels = _levels(cfg)
     k = cfg.n_hidden + 1
     vec = q_vector(state.q.beta)
@@ -580,10 +604,17 @@ def _learn(state: IMQELMState, obs, level, r_ex, next_obs, terminal, cfg: IMQELM
         r_eff = big_r + jnp.where(terminal, cfg.gamma * v_fall, 0.0)
         inv = state.q_rls.p / c_forget
         v = x_sa - cfg.gamma * x_next
-        iu, vi = elm.matvec(inv, x_sa), elm.vecmat(v, inv)
-        inv = inv - jnp.outer(iu, vi * (1.0 / (1.0 + jnp.sum(vi * x_sa))))
-        b = c_forget * state.q_rls.beta[:, 0] + x_sa * r_eff
+        # LSTD(lambda): A += z v^T, b += z R with the trace z in place of phi
+        z = x_sa
+        if cfg.critic_lambda:
+            z = cfg.gamma * cfg.critic_lambda * state.trace[side] + x_sa
+        iu, vi = elm.matvec(inv, z), elm.vecmat(v, inv)
+        inv = inv - jnp.outer(iu, vi * (1.0 / (1.0 + jnp.sum(vi * z))))
+        b = c_forget * state.q_rls.beta[:, 0] + z * r_eff
         q_rls = elm.RLSState(beta=b[:, None], p=inv)
+        if cfg.critic_lambda:  # the trial ends with a fall: its trace with it
+            state = state._replace(trace=state.trace.at[side].set(
+                jnp.where(terminal, 0.0, z)))
         q = state.q._replace(beta=q_beta(vec + cfg.kappa * (elm.matvec(inv, b) - vec), k))
 
     # the improved action at s_t, read off the updated evaluation ELM (eq. 8)
@@ -615,7 +646,7 @@ def observe(state: IMQELMState, obs, action, r_ex, next_obs, terminal, active,
         return _observe_only(state, obs, level, r_ex, next_obs, terminal, active, cfg)
     new, diag = _learn(state, obs, level, r_ex, next_obs, terminal, cfg)
     if cfg.mirror and cfg.learn:
-        new, _ = _learn(new, -obs, -level, r_ex, -next_obs, terminal, cfg)
+        new, _ = _learn(new, -obs, -level, r_ex, -next_obs, terminal, cfg, side=1)
     v_next, h, big_r, td, u_now, a_star = diag
     # a sum is finite iff every term is (a NaN or an infinity carries through; a sum that
     # overflows counts as not finite too), and it reads each matrix once
@@ -765,7 +796,8 @@ def end_trial(state: IMQELMState, active, cfg: IMQELMConfig) -> IMQELMState:
     trial counter back to 0, the noise decayed (where ``active``)."""
     lengths = jnp.concatenate([state.lengths[1:], state.trial_t[None]])
     new = state._replace(trial_t=jnp.zeros((), jnp.int32), lengths=lengths,
-                         sigma=jnp.maximum(state.sigma * cfg.noise_decay, cfg.min_noise))
+                         sigma=jnp.maximum(state.sigma * cfg.noise_decay, cfg.min_noise),
+                         trace=_no_trace(cfg))
     return jax.tree.map(lambda a, b: jnp.where(active, a, b), new, state)
 
 
@@ -795,7 +827,8 @@ def redraw(state: IMQELMState, cfg: IMQELMConfig) -> IMQELMState:
         q_rls, a_rls = pick(kept.q_rls, q_rls), pick(kept.actor_rls, a_rls)
         kept = kept._replace(has=jnp.zeros((), bool))
     return state._replace(q=q, actor=actor, q_rls=q_rls, actor_rls=a_rls, key=key,
-                          lengths=jnp.zeros_like(state.lengths), kept=kept)
+                          lengths=jnp.zeros_like(state.lengths), kept=kept,
+                          trace=_no_trace(cfg))
 
 
 def on_failure(state: IMQELMState, active, cfg: IMQELMConfig) -> IMQELMState:

@@ -54,6 +54,8 @@ CONFIGS = {
     "actor-deadband-greedy": {"actor_deadband": 0.05, "actor_target": "greedy"},
     "actor-deadband-se": {"actor_deadband": 0.02, "actor_deadband_se": 0.3},
     "actor-deadband-se-rls": {"actor_deadband_se": 0.3, "critic": "rls"},
+    "lstd-lambda": {"critic_lambda": 0.5},
+    "lstd-lambda-no-mirror": {"critic_lambda": 0.9, "mirror": False},
 }
 
 

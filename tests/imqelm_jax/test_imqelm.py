@@ -32,21 +32,27 @@ def test_recursive_solve_equals_the_window_solve_with_forgetting():
     np.testing.assert_allclose(st.beta, batch, rtol=2e-3, atol=2e-3)
 
 
-def _batch_lstd(x, x_next, r, ridge, mu):
-    """LSTD over the window: A = sum w phi (phi - gamma phi')^T + ridge mu^n I, b = sum w phi r."""
+def _batch_lstd(x, x_next, r, ridge, mu, trace_decay=0.0):
+    """LSTD(lambda) over the window: A = sum w z (phi - gamma phi')^T + ridge mu^n I,
+    b = sum w z r, z_t = trace_decay z_(t-1) + phi_t (gamma lambda; 0: z = phi)."""
     n, p = x.shape
     w = mu ** np.arange(n - 1, -1, -1)
-    a = (x * w[:, None]).T @ (x - x_next) + ridge * mu**n * np.eye(p)
-    return np.linalg.solve(a, (x * w[:, None]).T @ r)
+    z = np.zeros_like(x)
+    for t in range(n):
+        z[t] = x[t] + (trace_decay * z[t - 1] if t else 0.0)
+    a = (z * w[:, None]).T @ (x - x_next) + ridge * mu**n * np.eye(p)
+    return np.linalg.solve(a, (z * w[:, None]).T @ r)
 
 
-def test_recursive_lstd_equals_the_batch_fixed_point():
+@pytest.mark.parametrize("lam", [0.0, 0.7], ids=["lstd", "lstd-lambda"])
+def test_recursive_lstd_equals_the_batch_fixed_point(lam):
     """The critic's recursive LSTD (Sherman-Morrison) equals the batch LSTD fixed point on
-    the same transitions; checked through observe with kappa 1 and learning switched to
-    the evaluation ELM only (the actor's changes do not enter a fixed-policy check, so the
-    policy is made deterministic: no noise)."""
+    the same transitions, LSTD(lambda)'s with ``critic_lambda``; checked through observe
+    with kappa 1 and learning switched to the evaluation ELM only (the actor's changes do
+    not enter a fixed-policy check, so the policy is made deterministic: no noise)."""
     cfg = _cfg(critic="lstd", kappa=1.0, critic_forgetting=0.995, intrinsic=False, mirror=False,
-               actor_noise=0.0, ridge=1.0, actor_forgetting=1.0, actor_step=0.0)
+               actor_noise=0.0, ridge=1.0, actor_forgetting=1.0, actor_step=0.0,
+               critic_lambda=lam)
     st = imqelm.init(jax.random.PRNGKey(1), cfg)
     rng = np.random.default_rng(1)
     xs, xns, rs = [], [], []
@@ -63,8 +69,30 @@ def test_recursive_lstd_equals_the_batch_fixed_point():
         rs.append(float(r))
         st, _, _ = imqelm.observe(st, s, idx, r, s2, jnp.asarray(False), jnp.asarray(True), cfg)
     want = _batch_lstd(np.array(xs, np.float64), np.array(xns, np.float64),
-                       np.array(rs), cfg.ridge, cfg.critic_forgetting)
+                       np.array(rs), cfg.ridge, cfg.critic_forgetting, cfg.gamma * lam)
     np.testing.assert_allclose(imqelm.q_vector(st.q.beta), want, rtol=1e-2, atol=1e-2)
+    if lam:  # the one-step fixed point is another one
+        one_step = _batch_lstd(np.array(xs, np.float64), np.array(xns, np.float64),
+                               np.array(rs), cfg.ridge, cfg.critic_forgetting)
+        assert np.max(np.abs(one_step - want)) > 0.05
+
+
+def test_lstd_lambda_traces_restart_with_each_trial_and_draw():
+    """A fall clears the trace it ends (and the mirror's), as do end_trial and redraw:
+    the next trial's first update regresses on its own features alone."""
+    cfg = _cfg(critic_lambda=0.9)
+    st = imqelm.init(jax.random.PRNGKey(0), cfg)
+    assert st.trace.shape == (2, 2 * (cfg.n_hidden + 1))
+    yes = jnp.asarray(True)
+    s = jnp.asarray([0.01, 0.1, 0.0, 0.0], jnp.float32)
+    step = lambda st, term: imqelm.observe(st, s, jnp.asarray(12), jnp.asarray(0.0), 0.9 * s,  # noqa: E731
+                                           jnp.asarray(term), yes, cfg)[0]
+    st = step(st, False)
+    assert float(jnp.max(jnp.abs(st.trace))) > 0.1 and not np.allclose(st.trace[0], st.trace[1])
+    assert float(jnp.max(jnp.abs(imqelm.end_trial(st, yes, cfg).trace))) == 0.0
+    assert float(jnp.max(jnp.abs(imqelm.redraw(st, cfg).trace))) == 0.0
+    assert float(jnp.max(jnp.abs(step(st, True).trace))) == 0.0
+    assert imqelm.init(jax.random.PRNGKey(0), _cfg()).trace is None  # lambda 0: no state
 
 
 def test_observe_is_masked_and_learn_false_keeps_the_weights():
@@ -280,7 +308,8 @@ def test_redraw_when_stuck_gives_new_hidden_layers():
                                          ("critic_trace_cap", -1.0), ("keep_after", -1),
                                          ("actor_trace_cap", -0.5),
                                          ("actor_deadband", -0.1),
-                                         ("actor_deadband_se", -1.0)])
+                                         ("actor_deadband_se", -1.0),
+                                         ("critic_lambda", 1.5), ("critic_lambda", -0.1)])
 def test_bad_config_names_the_field(field, value):
     with pytest.raises(C.ConfigError, match=f"agent.{field}"):
         imqelm.validate(_cfg(**{field: value}))
@@ -354,6 +383,12 @@ def test_a_fresh_evaluation_elm_s_f_is_not_followed_under_a_wide_se_band():
                                jnp.asarray(False), jnp.asarray(True), cfg)
     assert float(imqelm.actor_output(new.actor, obs, cfg)) == pytest.approx(
         float(imqelm.actor_output(st.actor, obs, cfg)), abs=1e-6)
+
+
+@pytest.mark.parametrize("other", [{"critic": "rls"}, {"solver": "window"}])
+def test_lstd_lambda_needs_the_recursive_lstd(other):
+    with pytest.raises(C.ConfigError, match="agent.critic_lambda"):
+        imqelm.validate(_cfg(critic_lambda=0.5, **other))
 
 
 def test_mirror_needs_symmetric_levels():
