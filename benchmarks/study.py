@@ -45,17 +45,24 @@ _PREVIOUS = {"agent.force_levels": "-1,1", "agent.actor_obs_scale": "",
 _EVERY_FALL = {"agent.reinit_when_stuck": True, "agent.stuck_diff": 1_000_000,
                "agent.stuck_max_len": 1_000_000_000}
 #: session 18's combination of the one-knob changes with the fewest falls: the robust
-#: preset's learner since session 19 (``config.ROBUST_AGENT``, written here as overrides),
-#: not the paper preset's (under the paper preset's one test its frozen controllers are
-#: less robust, docs/learning.md)
+#: preset's learner since session 19 (``config.ROBUST_AGENT``, written here as overrides;
+#: since session 20 it also says the one-step LSTD, and its stall window is the paper
+#: preset's)
 _FEWEST_FALLS = {f"agent.{k}": ",".join(map(str, v)) if isinstance(v, tuple) else v
                  for k, v in ROBUST_AGENT.items()}
 VARIANTS: dict[str, tuple[str, dict, dict]] = {
     "paper": ("the paper preset: IM-Q-ELM solved in closed form (action ELM Net(4,8,1) at "
               "its own input scale, evaluation ELM Net(5,8,2) Q = V + (a - abar) F, fixed "
               "random hidden layers, recursive least squares with forgetting, 21 force "
-              "levels, re-drawn when the last 2 trials lie within 200 steps; "
-              "imqelm_jax/imqelm.py defaults)", {}, {}),
+              "levels, the evaluation ELM by LSTD(lambda) 0.5, re-drawn when the last 2 "
+              "trials lie within 800 steps; imqelm_jax/imqelm.py defaults)", {}, {}),
+    "paper-session-19": ("the paper preset as it was in sessions 15-19: one-step LSTD "
+                         "(lambda 0), re-drawn when the last 2 trials lie within 200 steps",
+                         {"agent.critic_lambda": 0.0, "agent.stuck_diff": 200}, {}),
+    "paper-one-step-lstd": ("the evaluation ELM by one-step LSTD (critic_lambda 0, not 0.5; "
+                            "session 20)", {"agent.critic_lambda": 0.0}, {}),
+    "paper-lambda-0.8": ("LSTD(lambda) with lambda 0.8 (not 0.5)",
+                         {"agent.critic_lambda": 0.8}, {}),
     "paper-previous": ("the paper preset as it was before (session 6): bang-bang force, the "
                        "action ELM at the evaluation ELM's input scale, re-drawn when the last "
                        "3 trials lie within 100 steps, xi 2", _PREVIOUS, {}),
@@ -65,7 +72,7 @@ VARIANTS: dict[str, tuple[str, dict, dict]] = {
                            "0.25 rad/s, 0.25 m, 0.25 m/s) instead of its own wider one",
                            {"agent.actor_obs_scale": ""}, {}),
     "paper-stuck-3": ("re-drawn when the last 3 trials lie within 100 steps (not 2 within "
-                      "200)", {"agent.stuck_history": 3, "agent.stuck_diff": 100}, {}),
+                      "800)", {"agent.stuck_history": 3, "agent.stuck_diff": 100}, {}),
     "paper-xi-2": ("IM weight xi 2 (gamma + xi lam / 2 = 1.11: the evaluation has no finite "
                    "fixed point where H is linear)", {"agent.xi": 2.0}, {}),
     "paper-window": ("both ELMs solved in batch form every 64 steps over a replay window of "
@@ -106,8 +113,8 @@ VARIANTS: dict[str, tuple[str, dict, dict]] = {
     "paper-critic-forgetting-0.998": ("the evaluation ELM's forgetting factor 0.998 (not "
                                       "0.999; session 13)",
                                       {"agent.critic_forgetting": 0.998}, {}),
-    "paper-stuck-800": ("re-drawn when the last 2 trials lie within 800 steps (not 200; "
-                        "session 11)", {"agent.stuck_diff": 800}, {}),
+    "paper-stuck-200": ("re-drawn when the last 2 trials lie within 200 steps (not 800; "
+                        "the preset's until session 19)", {"agent.stuck_diff": 200}, {}),
     "paper-gamma-0.95": ("gamma 0.95 (a 20-step horizon, not the paper's 0.86; session 13)",
                          {"agent.gamma": 0.95}, {}),
     "paper-redraw-every-fall": ("both ELMs re-drawn after every fall, learning within a "
@@ -115,10 +122,11 @@ VARIANTS: dict[str, tuple[str, dict, dict]] = {
                                 _EVERY_FALL, {}),
     "paper-actor-init-0.3": ("the action ELM's random output weights 0.3 (not 1; session 11)",
                              {"agent.actor_init": 0.3}, {}),
-    "paper-fewest-falls": ("the four one-knob changes with the fewest falls at 256 seeds "
-                           "together (session 18): re-drawn when the last 2 trials lie "
+    "paper-fewest-falls": ("the robust preset's learner (session 18's four one-knob changes "
+                           "with the fewest falls then): re-drawn when the last 2 trials lie "
                            "within 800 steps, the evaluation ELM's x scaled by 10 m, the "
-                           "action ELM's output weights drawn from U[-0.3, 0.3], a* = u + 2 F",
+                           "action ELM's output weights drawn from U[-0.3, 0.3], a* = u + 2 F, "
+                           "one-step LSTD",
                            _FEWEST_FALLS, {}),
     "control-no-learning": ("control: the paper preset without learning (output weights "
                             "keep their random draw; the re-draw rule alone)", _NO_LEARN, {}),

@@ -411,14 +411,17 @@ def _realistic() -> Config:
     28.5, frozen nominal 94.1 % against 90.9 %; docs/realistic.md). No deadband on F: the
     paper preset's 0.1 is four of this preset's levels wide, and cost falls here (256 seeds:
     median 22 against 19.5, session 14); and the noise floor it was measured with, 0.1
-    (the paper preset's 0.3 since session 15 is more than this preset's force range)."""
+    (the paper preset's 0.3 since session 15 is more than this preset's force range); and
+    the one-step LSTD and the stall window of 200 it was measured with (the paper preset's
+    LSTD(lambda) and window of 800 since session 20 were not measured on this robot)."""
     from imqelm_jax import imqelm
 
     levels = tuple(round(0.025 * i, 3) for i in range(-10, 11))
     return Config(algo="im-q-elm", env="nxtway",
                   agent=imqelm.IMQELMConfig(force_levels=levels, keep_after=1000,
                                             commit_after=1000, actor_deadband=0.0,
-                                            min_noise=0.1),
+                                            min_noise=0.1, critic_lambda=0.0,
+                                            stuck_diff=200),
                   protocol=_TESTED)
 
 
@@ -439,9 +442,10 @@ def _robust() -> Config:
     (``protocol.test_robots`` = :data:`ACCEPTANCE_ROBOTS`, ``test_trials`` 4): a test
     trial that falls is a fall of the run and training resumes, as with the paper
     preset's one test (issue 14; measured in docs/robustness.md). The learner trains on
-    the nominal robot only; it is the paper preset's with :data:`ROBUST_AGENT`'s four
-    changes (session 19: with the test they cost no bar, and they take the median falls
-    from 19 to 15.5 on the default seeds and the held-out success over 99 %). Its test
+    the nominal robot only; it is the paper preset's with :data:`ROBUST_AGENT`'s changes
+    (session 19: with the test they cost no bar, and they take the median falls from 19
+    to 15.5 on the default seeds and the held-out success over 99 %; the one-step LSTD,
+    session 20). Its test
     trials, two thirds of a run's steps, are stepped by their own program
     (``test_program`` "frozen": 1.4 times faster, docs/performance.md session 16)."""
     from imqelm_jax import imqelm
@@ -458,8 +462,11 @@ def _robust() -> Config:
 #: U[-0.3, 0.3], a* = u + 2 F. Under the paper preset they cost frozen robustness
 #: (docs/learning.md); under the acceptance test the fragile controllers are refused, and
 #: on 1024 held-out seeds every bar of issue 14 held (docs/robustness.md, session 19).
+#: Since session 20 the paper preset has the stall window of 800 and LSTD(lambda) 0.5; the
+#: robust preset keeps the one-step LSTD it was measured with (with lambda 0.5 its median
+#: falls went from 15.5 to 21 on the default seeds, docs/robustness.md)
 ROBUST_AGENT = dict(stuck_diff=800, obs_scale=(0.025, 0.25, 10.0, 0.25), actor_init=0.3,
-                    actor_step=2.0)
+                    actor_step=2.0, critic_lambda=0.0)
 
 
 #: name -> a function building the preset (the algorithms' configs live in modules that

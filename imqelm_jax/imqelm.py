@@ -149,8 +149,11 @@ class IMQELMConfig:
     # phi_t, so that a force's effect on the TD errors of the steps after it reaches its F
     # (at T = 0.01 s one step's action gap is O(T), Baird 1994), and an 8-unit V's error
     # in the state reached weighs less on the fit. The trace restarts with each trial
-    # and each draw; the mirrored transitions keep a trace of their own. LSTD only.
-    critic_lambda: float = 0.0
+    # and each draw; the mirrored transitions keep a trace of their own. The recursive
+    # LSTD's only (critic "rls" and solver "window" have no trace and ignore it). 0.5
+    # with the stall window of 800 (session 20, 256 seeds): median falls 10 -> 6, one draw
+    # per run 48.8 -> 62.5 % (docs/learning.md); under the robust preset it cost falls
+    critic_lambda: float = 0.5
     actor_forgetting: float = 0.999
     # forgetting is suspended at a step where the inverse's trace exceeds cap times its
     # prior's (P_0 = I / ridge; 0: always forget). With forgetting below 1 and inputs that
@@ -188,7 +191,9 @@ class IMQELMConfig:
     # --- re-draw when learning stalls ---
     reinit_when_stuck: bool = True
     stuck_history: int = 2
-    stuck_diff: int = 200
+    # 800 since session 20 (200 before; with LSTD(lambda) it takes the median falls from 7
+    # to 6 on the default seeds, docs/learning.md)
+    stuck_diff: int = 800
     # ... and all of them shorter than this: a run whose trials last long is learning, and
     # its ELMs are kept even when those trials are alike
     stuck_max_len: int = 1_000_000_000
@@ -219,8 +224,8 @@ class IMQELMConfig:
     #: a stored config (a checkpoint's, a results.json's) that lacks one of these fields was
     #: written before it existed, when the code behaved as this value, not as today's
     #: default (``config.from_dict``): a resumed pre-session-14 sweep goes on without the
-    #: deadband it was trained without
-    ABSENT_AS: ClassVar[dict] = {"actor_deadband": 0.0}
+    #: deadband it was trained without (and a pre-session-20 one with one-step LSTD)
+    ABSENT_AS: ClassVar[dict] = {"actor_deadband": 0.0, "critic_lambda": 0.0}
 
     @property
     def n_actions(self) -> int:
@@ -269,10 +274,6 @@ def validate(cfg: IMQELMConfig, prefix: str = "agent.") -> IMQELMConfig:
     _check_number(p + "actor_forgetting", cfg.actor_forgetting, 0.0, 1.0, lo_open=True)
     _check_choice(p + "critic", cfg.critic, ("rls", "lstd"))
     _check_number(p + "critic_lambda", cfg.critic_lambda, 0.0, 1.0)
-    if cfg.critic_lambda and (cfg.critic != "lstd" or cfg.solver != "recursive"):
-        raise ConfigError(f"{p}critic_lambda must be 0 unless {p}critic is 'lstd' and "
-                          f"{p}solver 'recursive' (the trace is LSTD(lambda)'s); got "
-                          f"{cfg.critic_lambda!r}")
     _check_number(p + "critic_trace_cap", cfg.critic_trace_cap, 0.0, 1e6)
     _check_number(p + "actor_trace_cap", cfg.actor_trace_cap, 0.0, 1e6)
     _check_choice(p + "actor_target", cfg.actor_target, ("gradient", "greedy"))
@@ -386,8 +387,14 @@ def init(key: chex.PRNGKey, cfg: IMQELMConfig) -> IMQELMState:
                        trace=_no_trace(cfg))
 
 
+def _traced(cfg: IMQELMConfig) -> bool:
+    """Whether the evaluation ELM's solve is LSTD(lambda) with a trace (lambda > 0, the
+    recursive LSTD)."""
+    return bool(cfg.critic_lambda) and cfg.critic == "lstd" and cfg.solver == "recursive"
+
+
 def _no_trace(cfg: IMQELMConfig):
-    if not cfg.critic_lambda:
+    if not _traced(cfg):
         return None
     return jnp.zeros((2, 2 * (cfg.n_hidden + 1)), jnp.float32)
 
@@ -606,13 +613,13 @@ def _learn(state: IMQELMState, obs, level, r_ex, next_obs, terminal, cfg: IMQELM
         v = x_sa - cfg.gamma * x_next
         # LSTD(lambda): A += z v^T, b += z R with the trace z in place of phi
         z = x_sa
-        if cfg.critic_lambda:
+        if _traced(cfg):
             z = cfg.gamma * cfg.critic_lambda * state.trace[side] + x_sa
         iu, vi = elm.matvec(inv, z), elm.vecmat(v, inv)
         inv = inv - jnp.outer(iu, vi * (1.0 / (1.0 + jnp.sum(vi * z))))
         b = c_forget * state.q_rls.beta[:, 0] + z * r_eff
         q_rls = elm.RLSState(beta=b[:, None], p=inv)
-        if cfg.critic_lambda:  # the trial ends with a fall: its trace with it
+        if _traced(cfg):  # the trial ends with a fall: its trace with it
             state = state._replace(trace=state.trace.at[side].set(
                 jnp.where(terminal, 0.0, z)))
         q = state.q._replace(beta=q_beta(vec + cfg.kappa * (elm.matvec(inv, b) - vec), k))

@@ -101,8 +101,12 @@ def test_realistic_preset_is_the_paper_learner_on_the_built_robot():
     assert real.agent.actor_deadband == 0.0 and paper.agent.actor_deadband == 0.1
     # ... and the noise floor of before session 15 (0.3 is more than its force range)
     assert real.agent.min_noise == 0.1 and paper.agent.min_noise == 0.3
+    # ... and the one-step LSTD and the stall window of 200 it was measured with
+    assert real.agent.critic_lambda == 0.0 and paper.agent.critic_lambda == 0.5
+    assert real.agent.stuck_diff == 200 and paper.agent.stuck_diff == 800
     assert replace(real.agent, force_levels=paper.agent.force_levels, keep_after=0,
-                   commit_after=0, actor_deadband=0.1, min_noise=0.3) == paper.agent
+                   commit_after=0, actor_deadband=0.1, min_noise=0.3, critic_lambda=0.5,
+                   stuck_diff=800) == paper.agent
     # its ablation and its control keep the robot, the action set and the re-draw rule
     for algo in ("q-elm", "random-search"):
         cfg = C.for_algo(real, algo)

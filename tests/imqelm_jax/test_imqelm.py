@@ -92,7 +92,7 @@ def test_lstd_lambda_traces_restart_with_each_trial_and_draw():
     assert float(jnp.max(jnp.abs(imqelm.end_trial(st, yes, cfg).trace))) == 0.0
     assert float(jnp.max(jnp.abs(imqelm.redraw(st, cfg).trace))) == 0.0
     assert float(jnp.max(jnp.abs(step(st, True).trace))) == 0.0
-    assert imqelm.init(jax.random.PRNGKey(0), _cfg()).trace is None  # lambda 0: no state
+    assert imqelm.init(jax.random.PRNGKey(0), _cfg(critic_lambda=0.0)).trace is None
 
 
 def test_observe_is_masked_and_learn_false_keeps_the_weights():
@@ -386,9 +386,9 @@ def test_a_fresh_evaluation_elm_s_f_is_not_followed_under_a_wide_se_band():
 
 
 @pytest.mark.parametrize("other", [{"critic": "rls"}, {"solver": "window"}])
-def test_lstd_lambda_needs_the_recursive_lstd(other):
-    with pytest.raises(C.ConfigError, match="agent.critic_lambda"):
-        imqelm.validate(_cfg(critic_lambda=0.5, **other))
+def test_lstd_lambda_is_the_recursive_lstds_only(other):
+    cfg = imqelm.validate(_cfg(critic_lambda=0.5, **other))
+    assert imqelm.init(jax.random.PRNGKey(0), cfg).trace is None
 
 
 def test_mirror_needs_symmetric_levels():
@@ -484,7 +484,7 @@ def test_window_solve_is_the_batch_lstd_fixed_point_of_the_recursive_form():
     kappa 1, no forgetting), one window solve over the transitions equals the recursive
     LSTD after the same transitions one at a time; the action ELM keeps its weights."""
     common = dict(critic="lstd", kappa=1.0, critic_forgetting=1.0, intrinsic=False,
-                  mirror=False, actor_noise=0.0, ridge=1.0, actor_forgetting=1.0,
+                  critic_lambda=0.0, mirror=False, actor_noise=0.0, ridge=1.0, actor_forgetting=1.0,
                   actor_step=0.0)
     rec_cfg = _cfg(**common)
     win_cfg = _cfg(solver="window", window=64, solve_every=40, **common)
