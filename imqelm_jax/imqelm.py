@@ -20,7 +20,9 @@ them.
 * Evaluation ELM's output weights (eqs. 4, 5, 7): ``critic = "lstd"`` (default) the LSTD
   fixed point of the backup over the transitions seen (Bradtke & Barto 1996), old ones
   down-weighted by ``critic_forgetting``, kept as A^-1 and b and updated by
-  Sherman-Morrison, the weights moved by kappa toward ``A^-1 b``; ``"rls"`` the recursive
+  Sherman-Morrison, the weights moved by kappa toward ``A^-1 b``; LSTD(lambda) (Boyan
+  1999) with ``critic_lambda`` > 0 (the preset's 0.5): the eligibility trace in place of
+  the features in A and b (0: eq. 4's one-step backup); ``"rls"`` the recursive
   least-squares (OS-ELM) fit to eq. 7's targets ``Q + kappa [R + gamma V' - Q]``.
 * Action ELM's output weights: the recursive least-squares fit of ``u(s_t)`` to the
   improved action read off the updated evaluation ELM (eq. 8): ``u + actor_step F``

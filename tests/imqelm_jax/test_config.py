@@ -142,6 +142,12 @@ def test_a_stored_config_without_a_later_field_reads_as_the_code_behaved_then():
     assert C.from_dict(stored).agent.actor_deadband == 0.1
     assert not same_config(old, paper)
     assert same_config(old, replace(paper, agent=replace(paper.agent, actor_deadband=0.0)))
+    # critic_lambda came in session 20 with the preset's 0.5: before it, one-step LSTD
+    assert paper.agent.critic_lambda == 0.5
+    old = {**stored, "agent": {k: v for k, v in stored["agent"].items()
+                               if k != "critic_lambda"}}
+    assert C.from_dict(old).agent.critic_lambda == 0.0
+    assert C.from_dict(stored).agent.critic_lambda == 0.5
 
 
 def test_listed_test_robots_are_validated_and_round_trip():
