@@ -469,13 +469,14 @@ def test_frozen_test_program_resumes_from_a_chunk_to_the_same_runs():
     kept = {}
 
     def on_chunk(st, i):
-        if i == 12:  # past the first test trials
-            kept["state"] = jax.tree.map(jnp.copy, st)
+        # the first chunk after which a test trial is on or has been (and runs go on)
+        if "state" not in kept and (bool(st.test.on.any()) or int(st.test.started.sum())):
+            kept["state"], kept["chunk"] = jax.tree.map(jnp.copy, st), i
 
     whole = P.run_batch(runner, keys, min_batch=4, on_chunk=on_chunk)
-    assert bool(kept["state"].test.on.any()) or int(kept["state"].test.started.sum()) > 0
-    resumed = P.run_batch(P.make_runner(cfg), keys, state=kept["state"], start_chunk=12,
-                          min_batch=4)
+    assert "state" in kept and not bool(np.all(np.asarray(kept["state"].done)))
+    resumed = P.run_batch(P.make_runner(cfg), keys, state=kept["state"],
+                          start_chunk=kept["chunk"], min_batch=4)
     for a, b in zip(jax.tree.leaves(whole), jax.tree.leaves(resumed), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
