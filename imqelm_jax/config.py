@@ -413,7 +413,8 @@ def _realistic() -> Config:
     median 22 against 19.5, session 14); and the noise floor it was measured with, 0.1
     (the paper preset's 0.3 since session 15 is more than this preset's force range); and
     the one-step LSTD and the stall window of 200 it was measured with (the paper preset's
-    LSTD(lambda) and window of 800 since session 20 were not measured on this robot)."""
+    LSTD(lambda) 0.5 and window of 800 since session 20 were worse here: 256 seeds, 98.0 %
+    after a median of 21 falls, mean 35.6, against 99.6 % after 19, mean 27.3)."""
     from imqelm_jax import imqelm
 
     levels = tuple(round(0.025 * i, 3) for i in range(-10, 11))
