@@ -386,7 +386,7 @@ def init(key: chex.PRNGKey, cfg: IMQELMConfig) -> IMQELMState:
                        buf=_window(cfg) if cfg.solver == "window" else None,
                        kept=Kept(q, actor, q_rls, a_rls, jnp.zeros((), bool))
                        if cfg.keep_after else None,
-                       trace=_no_trace(cfg))
+                       trace=_fresh_trace(cfg))
 
 
 def _traced(cfg: IMQELMConfig) -> bool:
@@ -395,7 +395,8 @@ def _traced(cfg: IMQELMConfig) -> bool:
     return bool(cfg.critic_lambda) and cfg.critic == "lstd" and cfg.solver == "recursive"
 
 
-def _no_trace(cfg: IMQELMConfig):
+def _fresh_trace(cfg: IMQELMConfig):
+    """Both traces at zero (None without LSTD(lambda)'s trace: :func:`_traced`)."""
     if not _traced(cfg):
         return None
     return jnp.zeros((2, 2 * (cfg.n_hidden + 1)), jnp.float32)
@@ -617,13 +618,13 @@ def _learn(state: IMQELMState, obs, level, r_ex, next_obs, terminal, cfg: IMQELM
         z = x_sa
         if _traced(cfg):
             z = cfg.gamma * cfg.critic_lambda * state.trace[side] + x_sa
+            # the trial ends with a fall: its trace with it
+            state = state._replace(trace=state.trace.at[side].set(
+                jnp.where(terminal, 0.0, z)))
         iu, vi = elm.matvec(inv, z), elm.vecmat(v, inv)
         inv = inv - jnp.outer(iu, vi * (1.0 / (1.0 + jnp.sum(vi * z))))
         b = c_forget * state.q_rls.beta[:, 0] + z * r_eff
         q_rls = elm.RLSState(beta=b[:, None], p=inv)
-        if _traced(cfg):  # the trial ends with a fall: its trace with it
-            state = state._replace(trace=state.trace.at[side].set(
-                jnp.where(terminal, 0.0, z)))
         q = state.q._replace(beta=q_beta(vec + cfg.kappa * (elm.matvec(inv, b) - vec), k))
 
     # the improved action at s_t, read off the updated evaluation ELM (eq. 8)
@@ -806,7 +807,7 @@ def end_trial(state: IMQELMState, active, cfg: IMQELMConfig) -> IMQELMState:
     lengths = jnp.concatenate([state.lengths[1:], state.trial_t[None]])
     new = state._replace(trial_t=jnp.zeros((), jnp.int32), lengths=lengths,
                          sigma=jnp.maximum(state.sigma * cfg.noise_decay, cfg.min_noise),
-                         trace=_no_trace(cfg))
+                         trace=_fresh_trace(cfg))
     return jax.tree.map(lambda a, b: jnp.where(active, a, b), new, state)
 
 
@@ -837,7 +838,7 @@ def redraw(state: IMQELMState, cfg: IMQELMConfig) -> IMQELMState:
         kept = kept._replace(has=jnp.zeros((), bool))
     return state._replace(q=q, actor=actor, q_rls=q_rls, actor_rls=a_rls, key=key,
                           lengths=jnp.zeros_like(state.lengths), kept=kept,
-                          trace=_no_trace(cfg))
+                          trace=_fresh_trace(cfg))
 
 
 def on_failure(state: IMQELMState, active, cfg: IMQELMConfig) -> IMQELMState:
