@@ -55,10 +55,15 @@ VARIANTS: dict[str, tuple[str, dict, dict]] = {
               "its own input scale, evaluation ELM Net(5,8,2) Q = V + (a - abar) F, fixed "
               "random hidden layers, recursive least squares with forgetting, 21 force "
               "levels, the evaluation ELM by LSTD(lambda) 0.5, re-drawn when the last 2 "
-              "trials lie within 800 steps; imqelm_jax/imqelm.py defaults)", {}, {}),
+              "trials lie within 800 steps, a trial's rest neither explored nor learned "
+              "once it has lasted 5000 steps; imqelm_jax/imqelm.py defaults)", {}, {}),
+    "paper-session-20": ("the paper preset as it was in session 20: exploring and learning "
+                         "throughout every trial (commit_after 0, not 5000)",
+                         {"agent.commit_after": 0}, {}),
     "paper-session-19": ("the paper preset as it was in sessions 15-19: one-step LSTD "
-                         "(lambda 0), re-drawn when the last 2 trials lie within 200 steps",
-                         {"agent.critic_lambda": 0.0, "agent.stuck_diff": 200}, {}),
+                         "(lambda 0), re-drawn when the last 2 trials lie within 200 steps, "
+                         "no commit", {"agent.critic_lambda": 0.0, "agent.stuck_diff": 200,
+                                       "agent.commit_after": 0}, {}),
     "paper-one-step-lstd": ("the evaluation ELM by one-step LSTD (critic_lambda 0, not 0.5; "
                             "session 20)", {"agent.critic_lambda": 0.0}, {}),
     "paper-lambda-0.8": ("LSTD(lambda) with lambda 0.8 (not 0.5)",
@@ -104,7 +109,7 @@ VARIANTS: dict[str, tuple[str, dict, dict]] = {
     "paper-noise-floor-0.1": ("exploration noise floor 0.1 of the force limit (not 0.3; "
                               "session 15)", {"agent.min_noise": 0.1}, {}),
     "paper-commit-1000": ("no exploration and no learning in a trial once it has lasted "
-                          "1000 steps (commit_after; session 10)",
+                          "1000 steps (commit_after 1000, not 5000; session 10)",
                           {"agent.commit_after": 1000}, {}),
     "paper-noise-hold-4": ("each exploration noise draw held for 4 steps (session 16)",
                            {"agent.noise_hold": 4}, {}),
@@ -126,7 +131,7 @@ VARIANTS: dict[str, tuple[str, dict, dict]] = {
                            "with the fewest falls then): re-drawn when the last 2 trials lie "
                            "within 800 steps, the evaluation ELM's x scaled by 10 m, the "
                            "action ELM's output weights drawn from U[-0.3, 0.3], a* = u + 2 F, "
-                           "one-step LSTD",
+                           "one-step LSTD, no commit",
                            _FEWEST_FALLS, {}),
     "control-no-learning": ("control: the paper preset without learning (output weights "
                             "keep their random draw; the re-draw rule alone)", _NO_LEARN, {}),

@@ -465,9 +465,11 @@ def _robust() -> Config:
 #: on 1024 held-out seeds every bar of issue 14 held (docs/robustness.md, session 19).
 #: Since session 20 the paper preset has the stall window of 800 and LSTD(lambda) 0.5; the
 #: robust preset keeps the one-step LSTD it was measured with (with lambda 0.5 its median
-#: falls went from 15.5 to 21 on the default seeds, docs/robustness.md)
+#: falls went from 15.5 to 21 on the default seeds, docs/robustness.md); since session 21
+#: the paper preset stops exploring a trial after 5000 steps, and the robust preset keeps
+#: exploring throughout as it was measured
 ROBUST_AGENT = dict(stuck_diff=800, obs_scale=(0.025, 0.25, 10.0, 0.25), actor_init=0.3,
-                    actor_step=2.0, critic_lambda=0.0)
+                    actor_step=2.0, critic_lambda=0.0, commit_after=0)
 
 
 #: name -> a function building the preset (the algorithms' configs live in modules that

@@ -199,6 +199,11 @@ class IMQELMConfig:
     # ... and all of them shorter than this: a run whose trials last long is learning, and
     # its ELMs are kept even when those trials are alike
     stuck_max_len: int = 1_000_000_000
+    # which ELMs a stall re-draws: "both" (the hidden layers, output weights and solver
+    # states of both), "actor" (the action ELM only: the evaluation ELM keeps what it has
+    # learned from the trials of earlier draws, so a fresh actor starts with a fitted F)
+    # or "critic" (the evaluation ELM only)
+    redraw_nets: str = "both"
     # > 0: when a trial reaches keep_after steps, both ELMs as they are then (output
     # weights and inverses) are kept; the next stall restores them, once, instead of a
     # fresh random draw (a draw that balanced that long is not thrown away for two short
@@ -209,8 +214,10 @@ class IMQELMConfig:
     # learn throughout). A controller that has balanced that long otherwise falls, now
     # and then, to the noise it explores with and starts over; the noise cannot simply
     # be switched off while learning goes on, because it alone identifies F
-    # (docs/learning.md measures both)
-    commit_after: int = 0
+    # (docs/learning.md measures both). 5000 (50 s) since session 21: with LSTD(lambda)
+    # it takes the median falls from 7 to 6 on 1024 seeds (--seed 4; mean -1.3 +- 0.2,
+    # paired), and a later commit leaves the controller refined longer than 1000 did
+    commit_after: int = 5000
     # "recursive": one rank-one closed-form update of each ELM a step (above);
     # "window": no per-step update; at the end of every block of solve_every steps both
     # ELMs are solved in batch form over a replay window of the latest ``window``
@@ -227,7 +234,8 @@ class IMQELMConfig:
     #: written before it existed, when the code behaved as this value, not as today's
     #: default (``config.from_dict``): a resumed pre-session-14 sweep goes on without the
     #: deadband it was trained without (and a pre-session-20 one with one-step LSTD)
-    ABSENT_AS: ClassVar[dict] = {"actor_deadband": 0.0, "critic_lambda": 0.0}
+    ABSENT_AS: ClassVar[dict] = {"actor_deadband": 0.0, "critic_lambda": 0.0,
+                                 "commit_after": 0}
 
     @property
     def n_actions(self) -> int:
@@ -305,6 +313,7 @@ def validate(cfg: IMQELMConfig, prefix: str = "agent.") -> IMQELMConfig:
     _check_int(p + "commit_after", cfg.commit_after, 0, 1_000_000_000)
     _check_int(p + "solve_every", cfg.solve_every, 1, 1_000_000)
     _check_choice(p + "solver", cfg.solver, ("recursive", "window"))
+    _check_choice(p + "redraw_nets", cfg.redraw_nets, ("both", "actor", "critic"))
     _check_int(p + "window", cfg.window, 1, 1_000_000)
     _check_int(p + "window_iters", cfg.window_iters, 1, 100)
     if not isinstance(cfg.force_levels, tuple) or len(set(cfg.force_levels)) < 2:
@@ -830,6 +839,10 @@ def redraw(state: IMQELMState, cfg: IMQELMConfig) -> IMQELMState:
     per run)."""
     key, sub = jax.random.split(state.key)
     q, actor, q_rls, a_rls = _draw(sub, cfg)
+    if cfg.redraw_nets == "actor":
+        q, q_rls = state.q, state.q_rls
+    elif cfg.redraw_nets == "critic":
+        actor, a_rls = state.actor, state.actor_rls
     kept = state.kept
     if cfg.keep_after:  # a kept state is restored (once) instead of the fresh draw
         pick = lambda a, b: jax.tree.map(lambda x, y: jnp.where(kept.has, x, y), a, b)  # noqa: E731

@@ -96,7 +96,7 @@ def test_realistic_preset_is_the_paper_learner_on_the_built_robot():
     # ... a long trial's ELMs kept for the next stall, and a long trial's rest neither
     # explored nor learned
     assert real.agent.keep_after == 1000 and paper.agent.keep_after == 0
-    assert real.agent.commit_after == 1000 and paper.agent.commit_after == 0
+    assert real.agent.commit_after == 1000 and paper.agent.commit_after == 5000
     # ... and no deadband on F (the paper preset's 0.1 is four of its levels wide)
     assert real.agent.actor_deadband == 0.0 and paper.agent.actor_deadband == 0.1
     # ... and the noise floor of before session 15 (0.3 is more than its force range)
@@ -105,7 +105,7 @@ def test_realistic_preset_is_the_paper_learner_on_the_built_robot():
     assert real.agent.critic_lambda == 0.0 and paper.agent.critic_lambda == 0.5
     assert real.agent.stuck_diff == 200 and paper.agent.stuck_diff == 800
     assert replace(real.agent, force_levels=paper.agent.force_levels, keep_after=0,
-                   commit_after=0, actor_deadband=0.1, min_noise=0.3, critic_lambda=0.5,
+                   commit_after=5000, actor_deadband=0.1, min_noise=0.3, critic_lambda=0.5,
                    stuck_diff=800) == paper.agent
     # its ablation and its control keep the robot, the action set and the re-draw rule
     for algo in ("q-elm", "random-search"):

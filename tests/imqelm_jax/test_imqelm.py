@@ -298,6 +298,24 @@ def test_redraw_when_stuck_gives_new_hidden_layers():
     np.testing.assert_array_equal(kept.q.w, st.q.w)
 
 
+@pytest.mark.parametrize("nets", ["actor", "critic"])
+def test_a_partial_redraw_keeps_the_other_elm_as_learned(nets):
+    cfg = _cfg(stuck_history=3, stuck_diff=5, redraw_nets=nets)
+    st = imqelm.init(jax.random.PRNGKey(0), cfg)
+    st = st._replace(trial_t=jnp.asarray(10, jnp.int32),
+                     lengths=jnp.asarray([0, 12, 11], jnp.int32))
+    new = imqelm.on_failure(st, jnp.asarray(True), cfg)
+    fresh, kept = (new.actor, new.q) if nets == "actor" else (new.q, new.actor)
+    old_fresh, old_kept = (st.actor, st.q) if nets == "actor" else (st.q, st.actor)
+    assert not np.allclose(fresh.w, old_fresh.w)
+    for a, b in zip(jax.tree.leaves(kept), jax.tree.leaves(old_kept), strict=True):
+        np.testing.assert_array_equal(a, b)
+    kept_rls, old_rls = ((new.q_rls, st.q_rls) if nets == "actor"
+                         else (new.actor_rls, st.actor_rls))
+    np.testing.assert_array_equal(kept_rls.p, old_rls.p)
+    np.testing.assert_array_equal(new.lengths, 0)
+
+
 @pytest.mark.parametrize("field,value", [("critic", "sgd"), ("gamma", 1.0), ("kappa", 0.0),
                                          ("actor_noise", -1.0), ("force_levels", (1.0,)),
                                          ("critic_forgetting", 0.0), ("noise_hold", 0),
@@ -309,7 +327,8 @@ def test_redraw_when_stuck_gives_new_hidden_layers():
                                          ("actor_trace_cap", -0.5),
                                          ("actor_deadband", -0.1),
                                          ("actor_deadband_se", -1.0),
-                                         ("critic_lambda", 1.5), ("critic_lambda", -0.1)])
+                                         ("critic_lambda", 1.5), ("critic_lambda", -0.1),
+                                         ("redraw_nets", "hidden")])
 def test_bad_config_names_the_field(field, value):
     with pytest.raises(C.ConfigError, match=f"agent.{field}"):
         imqelm.validate(_cfg(**{field: value}))
