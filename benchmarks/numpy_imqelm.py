@@ -95,6 +95,9 @@ def _phi_cdf(x: float) -> float:
 
 #: what a re-draw replaces and ``keep_after`` keeps: both ELMs, hidden and output
 _LEARNED = ("w_q", "b_q", "w_a", "b_a", "q_vec", "q_b", "q_p", "a_beta", "a_p")
+#: the evaluation ELM's and the action ELM's parts of it (``redraw_nets``)
+_CRITIC = ("w_q", "b_q", "q_vec", "q_b", "q_p")
+_ACTOR = ("w_a", "b_a", "a_beta", "a_p")
 
 
 class Agent:
@@ -265,7 +268,12 @@ class Agent:
         if c.reinit_when_stuck and np.all(np.abs(np.diff(self.lengths)) <= c.stuck_diff):
             hidden = draw(self.rng, c)  # drawn either way, as imqelm.redraw splits its key
             if self.kept is None:
+                # redraw_nets: the half that is not re-drawn keeps what it has learned
+                keep = {"both": (), "actor": _CRITIC, "critic": _ACTOR}[c.redraw_nets]
+                saved = {n: np.copy(getattr(self, n)) for n in keep}
                 self.set_weights(hidden)
+                for n, v in saved.items():
+                    setattr(self, n, v)
             else:  # keep_after: the kept ELMs restored, once
                 for n, v in self.kept.items():
                     setattr(self, n, v)

@@ -233,3 +233,29 @@ def test_actor_obs_scale_is_the_action_elms_input():
     u_old = np.array([same.actor_features(o) @ same.a_beta for o in obs])
     assert np.max(np.abs(u_old - u_np)) > 0.1  # the scale matters on these states
     np.testing.assert_array_equal(ag.q_features(obs[0], 0.5), same.q_features(obs[0], 0.5))
+
+
+@pytest.mark.parametrize("nets", ["both", "actor", "critic"])
+def test_a_stall_redraws_the_same_half_as_imqelm(nets):
+    """``redraw_nets``: after a stall the NumPy learner keeps the half of its state that
+    ``imqelm.redraw`` keeps (its re-drawn half comes from another generator)."""
+    cfg = I.IMQELMConfig(stuck_history=2, stuck_diff=10, redraw_nets=nets)
+    st = I.init(jax.random.PRNGKey(3), cfg)
+    ag = N.Agent(cfg, _hidden(st))
+    yes = jnp.asarray(True)
+    for obs, a, r, nxt, _ in _transitions(cfg, 6):
+        st = I.observe(st, jnp.asarray(obs, jnp.float32), jnp.asarray(a),
+                       jnp.asarray(r, jnp.float32), jnp.asarray(nxt, jnp.float32),
+                       jnp.asarray(False), yes, cfg)[0]
+        ag.observe(obs, a, r, nxt, False)
+    before = {"critic": np.copy(ag.q_p), "actor": np.copy(ag.a_p)}
+    jax_before = {"critic": np.asarray(st.q_rls.p), "actor": np.asarray(st.actor_rls.p)}
+    st = I.on_failure(st, yes, cfg)  # 6 steps after a history of zeros: a stall
+    ag.on_failure()
+    assert ag.redraws == 1
+    jax_after = {"critic": np.asarray(st.q_rls.p), "actor": np.asarray(st.actor_rls.p)}
+    after = {"critic": ag.q_p, "actor": ag.a_p}
+    for half in ("critic", "actor"):
+        kept = nets == ("actor" if half == "critic" else "critic")
+        assert np.array_equal(after[half], before[half]) == kept, half
+        assert np.array_equal(jax_after[half], jax_before[half]) == kept, half
