@@ -668,8 +668,12 @@ def observe(state: IMQELMState, obs, action, r_ex, next_obs, terminal, active,
         new, _ = _learn(new, -obs, -level, r_ex, -next_obs, terminal, cfg, side=1)
     v_next, h, big_r, td, u_now, a_star = diag
     # a sum is finite iff every term is (a NaN or an infinity carries through; a sum that
-    # overflows counts as not finite too), and it reads each matrix once
-    finite = jnp.isfinite(sum(jnp.sum(a) for a in (new.q_rls.beta, new.q_rls.p,
+    # overflows counts as not finite too), and it reads each matrix once. With LSTD, Q's
+    # weights are A^-1 b, a pass over the whole inverse: a non-finite entry of it makes
+    # its row of A^-1 b non-finite (inf * 0 is NaN), so they stand in for the (2k, 2k)
+    # inverse's own sum, one pass over it fewer a step
+    critic = new.q.beta if cfg.critic == "lstd" else new.q_rls.p
+    finite = jnp.isfinite(sum(jnp.sum(a) for a in (new.q_rls.beta, critic,
                                                     new.actor_rls.beta, new.actor_rls.p)))
     learned = finite & cfg.learn
     if cfg.commit_after:

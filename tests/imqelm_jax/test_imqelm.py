@@ -581,3 +581,31 @@ def test_window_solver_runs_in_the_protocol_and_learns():
     assert bool(np.all(np.asarray(end.done))) and np.all(np.asarray(end.nonfinite) == 0)
     assert np.all(np.asarray(end.agent.buf.valid).any(axis=1))
     assert not np.allclose(np.asarray(end.agent.q.beta), np.asarray(start.agent.q.beta))
+
+
+@pytest.mark.parametrize("critic", ["lstd", "rls"])
+@pytest.mark.parametrize("bad", [np.nan, np.inf, "next_obs"])
+def test_a_non_finite_update_is_dropped(critic, bad):
+    """An update whose result is not finite (one NaN or infinity anywhere in the
+    evaluation ELM's inverse, or a non-finite state) leaves every learned part as it was;
+    the step counters still advance."""
+    cfg = _cfg(critic=critic)
+    st = imqelm.init(jax.random.PRNGKey(2), cfg)
+    s = jnp.asarray([0.01, -0.05, 0.02, 0.0], jnp.float32)
+    nxt = s + 0.01
+    if bad == "next_obs":
+        nxt = nxt.at[1].set(jnp.nan)
+    else:
+        st = st._replace(q_rls=st.q_rls._replace(p=st.q_rls.p.at[3, 11].set(bad)))
+    new, _, _ = imqelm.observe(st, s, jnp.asarray(12), jnp.asarray(0.0), nxt,
+                               jnp.asarray(False), jnp.asarray(True), cfg)
+    for part in ("q", "actor", "q_rls", "actor_rls", "trace"):
+        for a, b in zip(jax.tree.leaves(getattr(new, part)), jax.tree.leaves(getattr(st, part)),
+                        strict=True):
+            np.testing.assert_array_equal(a, b, err_msg=part)
+    assert int(new.t) == int(st.t) + 1
+    # and a finite one is taken
+    ok, _, _ = imqelm.observe(imqelm.init(jax.random.PRNGKey(2), cfg), s, jnp.asarray(12),
+                              jnp.asarray(0.0), s + 0.01, jnp.asarray(False),
+                              jnp.asarray(True), cfg)
+    assert not np.array_equal(ok.q_rls.p, imqelm.init(jax.random.PRNGKey(2), cfg).q_rls.p)
