@@ -93,11 +93,11 @@ def _phi_cdf(x: float) -> float:
     return 0.5 * (1.0 + math.erf(x / _SQRT2))
 
 
-#: what a re-draw replaces and ``keep_after`` keeps: both ELMs, hidden and output
-_LEARNED = ("w_q", "b_q", "w_a", "b_a", "q_vec", "q_b", "q_p", "a_beta", "a_p")
-#: the evaluation ELM's and the action ELM's parts of it (``redraw_nets``)
+#: the evaluation ELM's and the action ELM's state, hidden and output (``redraw_nets``
+#: re-draws one of them); what a re-draw replaces and ``keep_after`` keeps: both
 _CRITIC = ("w_q", "b_q", "q_vec", "q_b", "q_p")
 _ACTOR = ("w_a", "b_a", "a_beta", "a_p")
+_LEARNED = _CRITIC + _ACTOR
 
 
 class Agent:

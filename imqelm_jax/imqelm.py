@@ -201,8 +201,10 @@ class IMQELMConfig:
     stuck_max_len: int = 1_000_000_000
     # which ELMs a stall re-draws: "both" (the hidden layers, output weights and solver
     # states of both), "actor" (the action ELM only: the evaluation ELM keeps what it has
-    # learned from the trials of earlier draws, so a fresh actor starts with a fitted F)
-    # or "critic" (the evaluation ELM only)
+    # learned from the trials of earlier draws) or "critic" (the evaluation ELM only).
+    # Either half alone was worse (session 21, 256 seeds: 90.2 % and 80.5 % success
+    # against 100 %; docs/paper.md): a stall is a bad pair, and the half kept is often
+    # the bad one
     redraw_nets: str = "both"
     # > 0: when a trial reaches keep_after steps, both ELMs as they are then (output
     # weights and inverses) are kept; the next stall restores them, once, instead of a
@@ -836,8 +838,9 @@ def needs_redraw(state: IMQELMState, cfg: IMQELMConfig):
 
 
 def redraw(state: IMQELMState, cfg: IMQELMConfig) -> IMQELMState:
-    """Both ELMs re-drawn from the run's own re-draw key (fresh hidden layers, output
-    weights and RLS states at their priors), the key advanced, the trial history cleared.
+    """Both ELMs (or the one ``redraw_nets`` names) re-drawn from the run's own re-draw key
+    (fresh hidden layers, output weights and RLS states at their priors), the key advanced,
+    the trial history cleared.
     The protocol calls it only for the runs whose :func:`needs_redraw` holds after a fall
     (a batch-level gather, so that a step pays for the re-draws that happen, not for one
     per run)."""

@@ -590,7 +590,7 @@ def test_a_non_finite_update_is_dropped(critic, bad):
     evaluation ELM's inverse, or a non-finite state) leaves every learned part as it was;
     the step counters still advance."""
     cfg = _cfg(critic=critic)
-    st = imqelm.init(jax.random.PRNGKey(2), cfg)
+    st = fresh = imqelm.init(jax.random.PRNGKey(2), cfg)
     s = jnp.asarray([0.01, -0.05, 0.02, 0.0], jnp.float32)
     nxt = s + 0.01
     if bad == "next_obs":
@@ -605,7 +605,6 @@ def test_a_non_finite_update_is_dropped(critic, bad):
             np.testing.assert_array_equal(a, b, err_msg=part)
     assert int(new.t) == int(st.t) + 1
     # and a finite one is taken
-    ok, _, _ = imqelm.observe(imqelm.init(jax.random.PRNGKey(2), cfg), s, jnp.asarray(12),
-                              jnp.asarray(0.0), s + 0.01, jnp.asarray(False),
-                              jnp.asarray(True), cfg)
-    assert not np.array_equal(ok.q_rls.p, imqelm.init(jax.random.PRNGKey(2), cfg).q_rls.p)
+    ok, _, _ = imqelm.observe(fresh, s, jnp.asarray(12), jnp.asarray(0.0), s + 0.01,
+                              jnp.asarray(False), jnp.asarray(True), cfg)
+    assert not np.array_equal(ok.q_rls.p, fresh.q_rls.p)
