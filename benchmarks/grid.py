@@ -29,7 +29,14 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.sweep import UsageError, _positive_int, parse_env_sets, parse_sets, write_json
+from benchmarks.sweep import (
+    UsageError,
+    _positive_int,
+    add_compile_cache_option,
+    parse_env_sets,
+    parse_sets,
+    write_json,
+)
 from imqelm_jax import outputs
 
 
@@ -55,6 +62,7 @@ def parse_args(argv):
     ap.add_argument("--devices", default="all", metavar="N|all",
                     help="shard each batch over the first N local devices (default: all)")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_compile_cache_option(ap)
     ap.add_argument("--no-figures", action="store_true", help="skip the figure")
     return ap.parse_args(argv)
 
@@ -253,9 +261,10 @@ def main(argv=None) -> int:
         if n_points * n_seeds > 1_000_000:
             raise UsageError(f"--grid x --seeds: {n_points} points x {n_seeds} seeds is more "
                              "than 1,000,000 runs")
-        from benchmarks.sweep import check_devices, start_host_devices
+        from benchmarks.sweep import check_devices, start_compile_cache, start_host_devices
 
         start_host_devices(args.devices, n_points * n_seeds)
+        start_compile_cache(args.compile_cache)
         import jax
 
         devices = None if args.devices == "all" else check_devices(args.devices)

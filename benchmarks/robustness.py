@@ -97,6 +97,9 @@ def parse_args(argv):
                     help="output folder (default: DIR/robustness with --from, else "
                          "results/robustness)")
     ap.add_argument("--quiet", action="store_true", help="no progress bars")
+    from benchmarks.sweep import add_compile_cache_option
+
+    add_compile_cache_option(ap)
     ap.add_argument("--no-figures", action="store_true", help="skip the figure")
     return ap.parse_args(argv)
 
@@ -539,6 +542,14 @@ def main(argv=None) -> int:
         from benchmarks.sweep import start_host_devices
 
         start_host_devices("all", int(args.seeds))
+    from benchmarks.sweep import UsageError as SweepUsageError
+    from benchmarks.sweep import start_compile_cache
+
+    try:
+        start_compile_cache(args.compile_cache)
+    except SweepUsageError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
 
     import jax
 

@@ -372,7 +372,7 @@ def write_doc(path, md: str) -> None:
 
 @outputs.exits_on_write_error  # a full disk: one line naming the file, exit 1
 def main(argv=None) -> int:
-    from benchmarks.sweep import UsageError, _positive_int, write_json
+    from benchmarks.sweep import UsageError, _positive_int, add_compile_cache_option, write_json
     from imqelm_jax import config as C
 
     ap = argparse.ArgumentParser(prog="python -m benchmarks.study", description=__doc__,
@@ -393,6 +393,7 @@ def main(argv=None) -> int:
     ap.add_argument("--render", metavar="STUDY_JSON",
                     help="only rewrite --doc from a (possibly partial) study.json")
     ap.add_argument("--quiet", action="store_true")
+    add_compile_cache_option(ap)
     ap.add_argument("--from-sweep", metavar="SWEEP_DIR",
                     help="add the variants a default sweep ran (paper, q-reading) from its "
                          "results.json (same seeds and config) to OUT/study.json and rewrite "
@@ -435,9 +436,10 @@ def main(argv=None) -> int:
                 raise UsageError(f"--variants: unknown variant {v!r}; known: "
                                  + ", ".join(VARIANTS))
         extra = dict(s.split("=", 1) for s in args.set)
-        from benchmarks.sweep import start_host_devices
+        from benchmarks.sweep import start_compile_cache, start_host_devices
 
         start_host_devices("all", n)
+        start_compile_cache(args.compile_cache)
         for v in names:  # validate every variant before running any
             _, o, _ = VARIANTS[v]
             base = base_config(v, args.preset)

@@ -90,6 +90,7 @@ def parse_args(argv):
                          "(default: all; on a CPU-only host, one host device per core; "
                          "1: no sharding; results are the same on any count)")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_compile_cache_option(ap)
     ap.add_argument("--no-figures", action="store_true", help="skip the figures")
     ap.add_argument("--checkpoint-every", default="16", metavar="CHUNKS",
                     help="save the batched state to OUT/checkpoints/<algo> every CHUNKS chunks "
@@ -180,6 +181,42 @@ def check_frozen_options(args, cfgs: dict) -> dict | None:
         return None
     return {"theta0_rad": theta0, "horizon_s": horizon, "steps": int(round(horizon / dt)),
             "chatter_trials": trials, "chatter_seed": FROZEN_EVAL_SEED}
+
+
+def add_compile_cache_option(ap) -> None:
+    from imqelm_jax import host
+
+    ap.add_argument("--compile-cache", default=host.default_compile_cache(), metavar="DIR|off",
+                    help="keep compiled programs in DIR (JAX's persistent compilation cache: a "
+                         "second run skips most compiles; results are the same) or 'off' "
+                         "(cold: every program compiled, as issue 12 times the sweep); "
+                         "default: %(default)s; JAX_COMPILATION_CACHE_DIR, if set, wins")
+
+
+def check_compile_cache(text: str) -> str | None:
+    """``--compile-cache``: None for 'off', else the folder (created if missing); raises
+    UsageError naming the option where it is a file or cannot be created."""
+    if text == "off":
+        return None
+    path = _folder("--compile-cache", text)
+    if path.exists() and not path.is_dir():
+        raise UsageError(f"--compile-cache {text!r} exists and is not a folder (give a "
+                         "folder, or 'off')")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise UsageError(f"--compile-cache {text!r} cannot be created: {e.strerror or e} "
+                         "(give a writable folder, or 'off')") from None
+    return str(path)
+
+
+def start_compile_cache(text: str) -> str | None:
+    """Before the first compile: the cache ``--compile-cache`` names (checked by
+    :func:`check_compile_cache`), unless ``JAX_COMPILATION_CACHE_DIR`` is set. Returns the
+    folder in use, or None."""
+    from imqelm_jax import host
+
+    return host.use_compile_cache(check_compile_cache(text))
 
 
 def start_host_devices(devices_text: str, n_runs: int) -> int | None:
@@ -500,6 +537,7 @@ def check_summary(args, cfgs: dict, n_runs: int, every: int, devices, out: Path)
         "resume": args.resume is not None,
         "env_overrides": dict(base.env_overrides),
         "frozen_eval": args.frozen,
+        "compile_cache": args.compile_cache,
         "configs": {a: C.to_dict(c) for a, c in cfgs.items()},
     }
 
@@ -951,6 +989,11 @@ def main(argv=None) -> int:
         args.frozen = check_frozen_options(args, cfgs)
         if not args.check:
             start_host_devices(args.devices, n_runs)
+            args.compile_cache = start_compile_cache(args.compile_cache)
+        else:  # what a run would use, nothing created
+            args.compile_cache = os.environ.get("JAX_COMPILATION_CACHE_DIR") or (
+                None if args.compile_cache == "off"
+                else str(_folder("--compile-cache", args.compile_cache)))
         every, devices, out, previous, previous_cfgs = check_run_options(args, cfgs, n_runs)
     except (C.ConfigError, UsageError) as e:
         print(f"error: {e}", file=sys.stderr)
@@ -1005,6 +1048,8 @@ def _sweep(args, n_runs, cfgs, every, devices, out, previous, previous_cfgs, sto
         # the frozen evaluation's options (None: --no-frozen-eval); frozen_eval() says what
         # settle_time_s_* and rms_* of each algorithm are
         "frozen_eval": args.frozen,
+        # JAX's persistent compilation cache (None: off); compile_s is then a cache read
+        "compile_cache": args.compile_cache,
         "algorithms": {},
         "comparisons": {},
     }

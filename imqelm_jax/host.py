@@ -134,3 +134,33 @@ def warn_if_unpinned() -> None:
             "size. Import imqelm_jax first, or start Python with XLA_FLAGS='"
             + " ".join(CODEGEN_FLAGS) + "'.", RuntimeWarning, stacklevel=3)
 
+
+
+#: where the command-line jobs keep JAX's persistent compilation cache unless told
+#: otherwise (``--compile-cache``): ``$XDG_CACHE_HOME/imqelm_jax/xla``, else
+#: ``~/.cache/imqelm_jax/xla``
+def default_compile_cache() -> str:
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "imqelm_jax", "xla")
+
+
+def use_compile_cache(path: str | None) -> str | None:
+    """JAX's persistent compilation cache in the folder ``path`` for this process (None:
+    none), unless the user chose one (``JAX_COMPILATION_CACHE_DIR``, kept as it is).
+    Returns the folder in use, or None.
+
+    Why it is safe: a cached program is the executable XLA compiled for the same program,
+    compile options, backend and JAX version (the cache's key), so a run gives the same
+    bits with and without it (docs/performance.md, session 22: the default sweep's
+    per-run arrays, warm against cold). What it saves: the chunk programs' compiles, 3 to
+    7 s each on 2 cores, about a third of a default sweep's wall time once warm."""
+    chosen = os.environ.get("JAX_COMPILATION_CACHE_DIR")
+    if chosen:
+        return chosen
+    if path is None:
+        return None
+    import jax
+
+    os.makedirs(path, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", path)
+    return path

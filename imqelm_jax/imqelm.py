@@ -680,17 +680,42 @@ def observe(state: IMQELMState, obs, action, r_ex, next_obs, terminal, active,
     learned = finite & cfg.learn
     if cfg.commit_after:
         learned = learned & ~_committed(state, cfg)
-    new = jax.tree.map(lambda a, b: jnp.where(learned, a, b), new, state)
+    new = _tick(jax.tree.map(lambda a, b: jnp.where(learned, a, b), new, state), state,
+                active, cfg)
+    info = StepInfo(v=v_next.astype(f32), h=h.astype(f32), big_r=big_r.astype(f32),
+                    td=td.astype(f32), r_in=motivation.internal_error(u_now, a_star).astype(f32))
+    return new, info, None
+
+
+def _tick(new: IMQELMState, state: IMQELMState, active, cfg: IMQELMConfig) -> IMQELMState:
+    """The end of :func:`observe`: ``new`` (the learned state, or ``state`` where nothing
+    was learned) with the step counters advanced and ``keep_after``'s copy taken, where
+    ``active``; else ``state``."""
     new = new._replace(trial_t=state.trial_t + 1, t=state.t + 1)
     if cfg.keep_after:
         keep = new.trial_t == cfg.keep_after
         kept = Kept(new.q, new.actor, new.q_rls, new.actor_rls, jnp.ones((), bool))
         new = new._replace(kept=jax.tree.map(lambda a, b: jnp.where(keep, a, b), kept,
                                              state.kept))
-    new = jax.tree.map(lambda a, b: jnp.where(active, a, b), new, state)
-    info = StepInfo(v=v_next.astype(f32), h=h.astype(f32), big_r=big_r.astype(f32),
-                    td=td.astype(f32), r_in=motivation.internal_error(u_now, a_star).astype(f32))
-    return new, info, None
+    return jax.tree.map(lambda a, b: jnp.where(active, a, b), new, state)
+
+
+def frozen_step(state: IMQELMState, cfg: IMQELMConfig):
+    """Whether the run's next training step is frozen: the trial has lasted
+    ``commit_after`` steps, so that :func:`act` gives :func:`act_greedy`'s force and
+    :func:`observe` changes nothing but what :func:`skip_step` does (false without
+    ``commit_after``). ``protocol.test_program`` "frozen" steps such a step in its frozen
+    program, beside the test trials."""
+    if not cfg.commit_after:
+        return jnp.zeros((), bool)
+    return _committed(state, cfg)
+
+
+def skip_step(state: IMQELMState, active, cfg: IMQELMConfig) -> IMQELMState:
+    """What :func:`observe` does to the state in a :func:`frozen_step`, without computing
+    the update it would drop: the step counters (and ``keep_after``'s copy), where
+    ``active``."""
+    return _tick(state, state, active, cfg)
 
 
 def _observe_only(state: IMQELMState, obs, level, r_ex, next_obs, terminal, active,

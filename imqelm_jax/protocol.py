@@ -261,6 +261,18 @@ def _where_index(write, index, size: int):
     return jnp.where(write, index, size).astype(jnp.int32)
 
 
+def frozen_now(rs: RunState, cfg: Config, agent_lib):
+    """Whether the run's next step is one of the frozen program's
+    (``protocol.test_program`` "frozen"): a test trial's, or a training step that neither
+    explores nor learns (the agent's ``frozen_step``: ``agent.commit_after`` reached)
+    once the training trace, which records what observe computes, is written."""
+    on = rs.test.on
+    step = getattr(agent_lib, "frozen_step", None)
+    if step is not None:
+        on = on | (step(rs.agent, cfg.agent) & (rs.t >= cfg.protocol.trace_steps))
+    return on
+
+
 def _advance(rs: RunState, u: chex.Array, cfg: Config, params, agent_lib,
              phase: str | None = None):
     """One agent-environment step of one run (§3.3 steps 2 to 7), masked when done, up to
@@ -272,19 +284,21 @@ def _advance(rs: RunState, u: chex.Array, cfg: Config, params, agent_lib,
     the step.
 
     ``phase`` (``protocol.test_program`` "frozen": :func:`make_runner`'s two programs):
-    ``"learn"``, the run is masked while in a test trial (one that passes its training
-    trial waits out the chunk); ``"test"``, the frozen program, the step of a test trial
-    only: the controller's greedy force, no exploration and no learning update, so that a
-    test step costs about what the robot's does; the run is masked unless it is in a test
-    trial (one whose test trial fell waits out the chunk). None: every step here."""
+    ``"learn"``, the run is masked while its step is a frozen one (:func:`frozen_now`: a
+    test trial, or a committed training step; a run whose step turns frozen waits out the
+    chunk); ``"test"``, the frozen program, the frozen steps only: the controller's greedy
+    force, no exploration and no learning update (the agent's ``skip_step`` in a training
+    trial), so that such a step costs about what the robot's does; the run is masked
+    unless its step is frozen (one whose frozen stretch ends, by a fall, waits out the
+    chunk). None: every step here."""
     env = envs.make(cfg.env)
     a_cfg, p = cfg.agent, cfg.protocol
     active = ~rs.done
     frozen = phase == "test"
     if phase == "learn":
-        active = active & ~rs.test.on
+        active = active & ~frozen_now(rs, cfg, agent_lib)
     elif frozen:
-        active = active & rs.test.on
+        active = active & frozen_now(rs, cfg, agent_lib)
     obs = rs.obs
     testing = jnp.zeros((), bool) if rs.test is None else rs.test.on
     robot = None if rs.test is None else test_robot(rs.key, rs.test.started - 1, cfg, params)
@@ -317,9 +331,11 @@ def _advance(rs: RunState, u: chex.Array, cfg: Config, params, agent_lib,
         noise = jnp.stack([p.train_noise_theta * z[0], p.train_noise_theta_dot * z[1]])
         noise = jnp.where(testing, 0.0, noise)
         seen_obs = next_obs.at[:2].add(noise.astype(next_obs.dtype))
-    if frozen:  # what observe gives a test step: the agent as it is; no record
+    if frozen:  # what observe gives a frozen step: no update, no record
         zero = jnp.zeros((), jnp.float32)
         agent, si, record = rs.agent, StepInfo(zero, zero, zero, zero, zero), None
+        if hasattr(agent_lib, "frozen_step"):  # a committed training step: its counters
+            agent = agent_lib.skip_step(agent, active & ~testing, a_cfg)
     else:
         agent, si, record = agent_lib.observe(rs.agent, obs, idx, r_ex, seen_obs, fell,
                                               active & ~testing, a_cfg)
@@ -631,6 +647,9 @@ class Runner(NamedTuple):
     #: with ``frozen``, the jitted per-device row moves between the two (:func:`_movers`),
     #: built once, so that a plain ablation run in its twin's runner compiles none
     movers: Any = None
+    #: with ``frozen``, the jitted :func:`frozen_now` of every run of a batch: which
+    #: program steps each run next
+    frozen_now: Any = None
 
     def is_ready(self, b: int) -> bool:
         """Whether the chunk for a batch of ``b`` runs (padded) is compiled, or its
@@ -791,15 +810,16 @@ def make_runner(cfg: Config, params=None, devices=None,
     mode = "learn" if split else "lockstep"
     chunk, sharding = _jit_chunk(lambda rs, i: _chunk(rs, i, cfg, params, agent_lib, mode),
                                  devs)
-    frozen = None
+    frozen = now = None
     if split:
         fchunk, _ = _jit_chunk(
             lambda rs, i: _chunk(rs, i, cfg, params, agent_lib, "test"), devs)
         frozen = Runner(init=None, chunk=fchunk, cfg=cfg, compiled={}, sharding=sharding,
                         pad_multiple=pad_multiple, pending={})
+        now = jax.jit(jax.vmap(lambda r: frozen_now(r, _run_cfg(cfg, r.hyper), agent_lib)))
     return Runner(init=init, chunk=chunk, cfg=cfg, compiled={}, sharding=sharding,
                   pad_multiple=pad_multiple, pending={}, frozen=frozen,
-                  movers=_movers(sharding) if split else None)
+                  movers=_movers(sharding) if split else None, frozen_now=now)
 
 
 def _take(tree, idx):
@@ -983,13 +1003,15 @@ def _movers(sharding):
 
 def _run_split(runner: Runner, state: RunState, n_runs: int, i: int, on_chunk,
                compact: bool, min_batch: int) -> RunState:
-    """:func:`run_batch` with the test trials in their own program (``runner.frozen``,
-    ``protocol.test_program`` "frozen"). After each chunk, on each device, the runs that
-    learn go to the learning program's working batch and those in a test trial to the
+    """:func:`run_batch` with the frozen steps in their own program (``runner.frozen``,
+    ``protocol.test_program`` "frozen": the test trials, and the training steps after the
+    agent's commit, :func:`frozen_now`). After each chunk, on each device, the runs that
+    learn go to the learning program's working batch and those in a frozen stretch to the
     frozen program's, each the smallest compaction size that holds the device with the
     most of them, padded with runs the program masks (finished ones, then the other
-    phase's). A run that passes its training trial waits out the chunk in the learning
-    program, one whose test trial falls in the frozen program; either goes on from its
+    phase's). A run that passes its training trial or commits waits out the chunk in the
+    learning program, one whose frozen stretch ends with a fall in the frozen program;
+    either goes on from its
     own step count (the ``"learn"`` draws), so that its result is the same whatever the
     batch, the device count or the moment a program is ready (tests/imqelm_jax/
     test_protocol.py). A size is used once its program is ready (compiled, or compiled in
@@ -1027,7 +1049,7 @@ def _run_split(runner: Runner, state: RunState, n_runs: int, i: int, on_chunk,
     full = state
     while True:
         done = np.asarray(full.done).reshape(n_dev, m)
-        on = np.asarray(full.test.on).reshape(n_dev, m)
+        on = np.asarray(runner.frozen_now(full)).reshape(n_dev, m)
         if done.all():
             break
         learn = [np.flatnonzero(~done[d] & ~on[d]) for d in range(n_dev)]

@@ -1,4 +1,5 @@
 import json
+import os
 import subprocess
 import sys
 
@@ -100,6 +101,49 @@ def test_bad_input_exits_2_without_traceback(args, message, tmp_path):
                        capture_output=True, text=True, timeout=120)
     assert p.returncode == 2, p.stderr
     assert message in p.stderr and "Traceback" not in p.stderr
+
+
+def test_a_compile_cache_that_cannot_be_a_folder_exits_2(tmp_path):
+    (tmp_path / "file").write_text("x")
+    for bad, message in ((tmp_path / "file", "exists and is not a folder"),
+                         (tmp_path / "file" / "below", "cannot be created")):
+        p = subprocess.run([sys.executable, "-m", "benchmarks.sweep", "--seeds", "2",
+                            "--compile-cache", str(bad), "--out", str(tmp_path / "out")],
+                           capture_output=True, text=True, timeout=120,
+                           env={k: v for k, v in os.environ.items()
+                                if k != "JAX_COMPILATION_CACHE_DIR"})
+        assert p.returncode == 2, p.stderr
+        assert f"--compile-cache {str(bad)!r} {message}" in p.stderr
+        assert "Traceback" not in p.stderr
+    assert not (tmp_path / "out").exists()
+
+
+def test_the_compile_cache_fills_once_and_a_warm_sweep_gives_the_same_runs(tmp_path):
+    """``--compile-cache DIR`` (the default is a folder of the user's cache): the first
+    sweep writes the compiled programs there, the second reads them, and every per-run
+    result is the same; results.json says which cache was used."""
+    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    cache = tmp_path / "cache"
+    docs = []
+    for name in ("cold", "warm"):
+        out = tmp_path / name
+        p = subprocess.run([sys.executable, "-m", "benchmarks.sweep", "--seeds", "4",
+                            "--algos", "random-search", "--set", "protocol.max_failures=3",
+                            "--set", "protocol.success_steps=300", "--set",
+                            "protocol.chunk_steps=256", "--quiet", "--no-figures",
+                            "--no-frozen-eval", "--compile-cache", str(cache),
+                            "--out", str(out)], env=env, capture_output=True, text=True,
+                           timeout=600)
+        assert p.returncode == 0, p.stderr[-3000:]
+        docs.append(json.loads((out / "results.json").read_text()))
+        if name == "cold":
+            entries = sorted(cache.iterdir())
+            assert entries  # the chunk programs
+    assert sorted(cache.iterdir()) == entries  # nothing compiled the second time
+    assert all(d["compile_cache"] == str(cache) for d in docs)
+    a, b = (d["algorithms"]["random-search"]["per_run"] for d in docs)
+    for k in ("failures", "steps", "trial_lengths", "success"):
+        assert a[k] == b[k], k
 
 
 def _fresh_sweep(tmp_path, env, *extra):

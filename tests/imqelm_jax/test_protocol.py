@@ -460,6 +460,73 @@ def test_frozen_test_program_runs_do_not_depend_on_the_schedule(algo, monkeypatc
         _assert_same_runs(ready, [3, 11, 12], alone, [0, 1, 2])
 
 
+def _committing_cfg():
+    # the paper preset's commit, early enough for these short trials (after the trace)
+    cfg = _frozen_program_cfg()
+    return replace(cfg, agent=replace(cfg.agent, commit_after=120))
+
+
+@pytest.mark.parametrize("tilt", [0.0, 0.5], ids=["balancing", "falling"])
+def test_a_committed_training_step_is_the_same_in_the_frozen_program(tilt):
+    """Past ``commit_after`` a training step neither explores nor learns: the frozen
+    program's step (greedy force, the agent's skip_step) gives the learning program's
+    state bit for bit, each compiled on its own, a fall (end of trial, re-draw mask)
+    included."""
+    from envs import twip
+    from imqelm_jax import algorithms
+
+    cfg = _committing_cfg()
+    lib = algorithms.get(cfg.algo).module
+    _, params = P.env_params(cfg)
+    rs = P.init_run(_keys([5])[0], cfg)
+    y = twip.to_vector(rs.env_state).at[0].set(0.02 + tilt)
+    t = jnp.asarray(200, jnp.int32)
+    env_state = twip.from_vector(y, 0)
+    rs = rs._replace(env_state=env_state, obs=twip.observe(env_state), t=t, trial_t=t,
+                     agent=rs.agent._replace(t=t, trial_t=t))
+    assert bool(P.frozen_now(rs, cfg, lib)) and not bool(rs.test.on)
+    assert not bool(P.frozen_now(rs._replace(t=jnp.asarray(63, jnp.int32)), cfg, lib))
+    assert not bool(P.frozen_now(rs._replace(agent=rs.agent._replace(
+        trial_t=jnp.asarray(119, jnp.int32))), cfg, lib))
+
+    def step(phase):
+        return jax.jit(lambda r: P._advance(r, jnp.float32(0.3), cfg, params, lib,
+                                            phase)[1:])(rs)
+
+    (learn, masks_l), (frozen, masks_f) = step(None), step("test")
+    assert bool(masks_l[0]) == (tilt > 0)  # the fall is seen
+    for a, b in zip(jax.tree.leaves((learn, masks_l)), jax.tree.leaves((frozen, masks_f)),
+                    strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert int(frozen.agent.t) == 201
+    # and the learning program leaves a committed run as it is (it waits)
+    waited, _ = step("learn")
+    for a, b in zip(jax.tree.leaves(waited), jax.tree.leaves(rs), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_committed_training_steps_run_in_the_frozen_program_to_the_same_runs():
+    """With ``commit_after``, the rest of a long training trial moves to the frozen
+    program too: some run is there outside a test trial after a chunk, and every leaf of
+    the final state is the one the single learning program gives, with or without
+    compaction."""
+    cfg = _committing_cfg()
+    idx = list(range(16))
+    runner = P.make_runner(cfg)
+    seen = []
+    split = P.run_batch(runner, _keys(idx), min_batch=4, on_chunk=lambda st, i: seen.append(
+        bool(np.any(np.asarray(runner.frozen_now(st)) & ~np.asarray(st.test.on)
+                    & ~np.asarray(st.done)))))
+    assert any(seen)
+    whole = P.run_batch(P.make_runner(cfg), _keys(idx), compact=False)
+    one = P.run_batch(P.make_runner(replace(cfg, protocol=replace(
+        cfg.protocol, test_program="learning"))), _keys(idx), min_batch=4)
+    assert bool(one.success.any()) and int(one.test.falls.sum()) > 0
+    for st in (whole, one):
+        for a, b in zip(jax.tree.leaves(split), jax.tree.leaves(st), strict=True):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 def test_frozen_test_program_resumes_from_a_chunk_to_the_same_runs():
     """A checkpoint is the whole batch after a chunk, runs of both programs in it, some
     waiting: run_batch from it ends where the uninterrupted run ends."""
