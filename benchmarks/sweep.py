@@ -186,16 +186,28 @@ def check_frozen_options(args, cfgs: dict) -> dict | None:
 def add_compile_cache_option(ap) -> None:
     from imqelm_jax import host
 
-    ap.add_argument("--compile-cache", default=host.default_compile_cache(), metavar="DIR|off",
+    ap.add_argument("--compile-cache", default=None, metavar="DIR|off",
                     help="keep compiled programs in DIR (JAX's persistent compilation cache: a "
                          "second run skips most compiles; results are the same) or 'off' "
                          "(cold: every program compiled, as issue 12 times the sweep); "
-                         "default: %(default)s; JAX_COMPILATION_CACHE_DIR, if set, wins")
+                         f"default: {host.default_compile_cache()} (none, with a warning, "
+                         "where it cannot be created); JAX_COMPILATION_CACHE_DIR, if set, "
+                         "wins")
 
 
-def check_compile_cache(text: str) -> str | None:
+def check_compile_cache(text: str | None) -> str | None:
     """``--compile-cache``: None for 'off', else the folder (created if missing); raises
-    UsageError naming the option where it is a file or cannot be created."""
+    UsageError naming the option where a given folder is a file or cannot be created.
+    None (the option not given): the default folder, or no cache with a warning where
+    it cannot be made (a read-only home must not stop the main job)."""
+    if text is None:
+        from imqelm_jax import host
+
+        try:
+            return check_compile_cache(host.default_compile_cache())
+        except UsageError as e:
+            print(f"warning: no compilation cache: {e}", file=sys.stderr)
+            return None
     if text == "off":
         return None
     path = _folder("--compile-cache", text)
@@ -991,9 +1003,11 @@ def main(argv=None) -> int:
             start_host_devices(args.devices, n_runs)
             args.compile_cache = start_compile_cache(args.compile_cache)
         else:  # what a run would use, nothing created
+            from imqelm_jax import host
+
+            text = args.compile_cache or host.default_compile_cache()
             args.compile_cache = os.environ.get("JAX_COMPILATION_CACHE_DIR") or (
-                None if args.compile_cache == "off"
-                else str(_folder("--compile-cache", args.compile_cache)))
+                None if text == "off" else str(_folder("--compile-cache", text)))
         every, devices, out, previous, previous_cfgs = check_run_options(args, cfgs, n_runs)
     except (C.ConfigError, UsageError) as e:
         print(f"error: {e}", file=sys.stderr)

@@ -117,7 +117,11 @@ class ProtocolConfig:
     # function of the run's key and config alone; the two differ in rare runs, because
     # the two programs round the action ELM's output differently in its last bit, which
     # turns the greedy force at a level's midpoint (docs/performance.md, session 16).
-    # "frozen" needs a learner that does nothing at a block's end (config.validate says)
+    # "frozen" needs a learner that does nothing at a block's end (config.validate says).
+    # With agent.commit_after (the paper preset's 5000) "frozen" also steps the rest of a
+    # training trial past the commit, which neither explores nor learns (protocol.
+    # frozen_now). Not the paper preset's: at its 256 seeds the runs' waits at the
+    # programs' switches and the sorting cost what the cheaper steps save (session 22)
     test_program: str = "learning"
     # perturbations during training trials (robot only; issue 14's "noise and pushes during
     # training"), so that the learner meets the disturbances the robustness test applies

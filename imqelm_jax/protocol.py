@@ -14,7 +14,8 @@ Batching: :func:`make_runner` vmaps the unbatched :func:`_step` over runs and ad
 runs in lock step, ``chunk_steps`` per jit call; a finished run is masked (its state stops
 changing). Because every random number of run i comes from ``fold_in(key_i, ...)`` on
 run i's own counters, run i's result does not depend on the batch it is in. With
-``protocol.test_program`` "frozen" the test trials have a program of their own and
+``protocol.test_program`` "frozen" the test trials (and a training trial's rest after
+``agent.commit_after``: :func:`frozen_now`) have a program of their own and
 :func:`run_batch` sorts the runs between the two programs after every chunk.
 """
 

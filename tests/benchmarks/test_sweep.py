@@ -118,6 +118,21 @@ def test_a_compile_cache_that_cannot_be_a_folder_exits_2(tmp_path):
     assert not (tmp_path / "out").exists()
 
 
+def test_a_default_compile_cache_that_cannot_be_made_leaves_the_job_without_one(
+        tmp_path, monkeypatch, capsys):
+    # a read-only or odd home must not stop the main job; a folder the user names does
+    (tmp_path / "file").write_text("x")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "file"))
+    assert sweep.check_compile_cache(None) is None
+    assert "warning: no compilation cache" in capsys.readouterr().err
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "ok"))
+    assert sweep.check_compile_cache(None) == str(tmp_path / "ok" / "imqelm_jax" / "xla")
+    assert (tmp_path / "ok" / "imqelm_jax" / "xla").is_dir()
+    assert sweep.check_compile_cache("off") is None
+    with pytest.raises(sweep.UsageError, match="--compile-cache"):
+        sweep.check_compile_cache(str(tmp_path / "file"))
+
+
 def test_the_compile_cache_fills_once_and_a_warm_sweep_gives_the_same_runs(tmp_path):
     """``--compile-cache DIR`` (the default is a folder of the user's cache): the first
     sweep writes the compiled programs there, the second reads them, and every per-run
