@@ -11,6 +11,9 @@ The device count of the CPU backend is fixed when JAX initialises its backends, 
 :func:`use_host_cores` must run before the first JAX operation; afterwards, or when the
 user chose a count (``JAX_NUM_CPU_DEVICES``, ``XLA_FLAGS=--xla_force_host_platform_device_count``),
 it changes nothing. On a GPU host it only sizes the (unused) CPU backend.
+
+The codegen flags that keep run i's result independent of its batch (:data:`CODEGEN_FLAGS`)
+and the jobs' persistent compilation cache (:func:`use_compile_cache`) are set here too.
 """
 
 from __future__ import annotations
@@ -133,7 +136,6 @@ def warn_if_unpinned() -> None:
             "before imqelm_jax was imported): a run's result can then depend on its batch "
             "size. Import imqelm_jax first, or start Python with XLA_FLAGS='"
             + " ".join(CODEGEN_FLAGS) + "'.", RuntimeWarning, stacklevel=3)
-
 
 
 #: where the command-line jobs keep JAX's persistent compilation cache unless told
