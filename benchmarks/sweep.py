@@ -606,7 +606,9 @@ def run_algo(cfg, n_runs: int, seed: int, progress: bool = True, ckpt_dir: Path 
     state = runner.init(keys, hyper)
     runner.compile_for(state)  # the full-size chunk (waits for the compile above)
     compile_s = time.perf_counter() - t0
-    protocol.precompile_compactions(runner, state)  # the smaller ones, in the background
+    if runner.frozen is not None:  # the smaller ones, in the background (the frozen
+        # program's too); a single program's run_batch weighs them after its first chunk
+        protocol.precompile_compactions(runner, state)
     meta = {"config": C.to_dict(cfg), "seed": seed, "n_runs": n_runs,
             **({"grid": {k: [float(x) for x in v] for k, v in grid.items()}} if grid else {})}
     start = 0
@@ -653,7 +655,7 @@ def run_algo(cfg, n_runs: int, seed: int, progress: bool = True, ckpt_dir: Path 
     t1 = time.perf_counter()
     try:
         state = protocol.run_batch(runner, keys, state=state, start_chunk=start,
-                                   on_chunk=on_chunk)
+                                   on_chunk=on_chunk, compact="auto")
     except _Stop:
         if bar is not None:
             bar.close()  # so that the message after it starts on a line of its own

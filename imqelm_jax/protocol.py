@@ -22,6 +22,7 @@ run i's own counters, run i's result does not depend on the batch it is in. With
 from __future__ import annotations
 
 import dataclasses
+import time
 from typing import Any, NamedTuple
 
 import chex
@@ -651,6 +652,9 @@ class Runner(NamedTuple):
     #: with ``frozen``, the jitted :func:`frozen_now` of every run of a batch: which
     #: program steps each run next
     frozen_now: Any = None
+    #: batch size -> seconds its chunk took to lower and compile (a cache read, where
+    #: JAX's persistent cache holds it): what ``run_batch(compact="auto")`` weighs
+    compile_s: dict | None = None
 
     def is_ready(self, b: int) -> bool:
         """Whether the chunk for a batch of ``b`` runs (padded) is compiled, or its
@@ -666,7 +670,11 @@ class Runner(NamedTuple):
                                            sharding=self.sharding), state)
 
     def _compile(self, spec):
-        return self.chunk.lower(spec, jnp.asarray(0, jnp.int32)).compile()
+        t0 = time.perf_counter()
+        out = self.chunk.lower(spec, jnp.asarray(0, jnp.int32)).compile()
+        if self.compile_s is not None:
+            self.compile_s[int(jax.tree.leaves(spec)[0].shape[0])] = time.perf_counter() - t0
+        return out
 
     def compile_for(self, state: RunState):
         """The chunk compiled for this batch size (compiled once per size). Sharded, the
@@ -816,11 +824,12 @@ def make_runner(cfg: Config, params=None, devices=None,
         fchunk, _ = _jit_chunk(
             lambda rs, i: _chunk(rs, i, cfg, params, agent_lib, "test"), devs)
         frozen = Runner(init=None, chunk=fchunk, cfg=cfg, compiled={}, sharding=sharding,
-                        pad_multiple=pad_multiple, pending={})
+                        pad_multiple=pad_multiple, pending={}, compile_s={})
         now = jax.jit(jax.vmap(lambda r: frozen_now(r, _run_cfg(cfg, r.hyper), agent_lib)))
     return Runner(init=init, chunk=chunk, cfg=cfg, compiled={}, sharding=sharding,
                   pad_multiple=pad_multiple, pending={}, frozen=frozen,
-                  movers=_movers(sharding) if split else None, frozen_now=now)
+                  movers=_movers(sharding) if split else None, frozen_now=now,
+                  compile_s={})
 
 
 def _take(tree, idx):
@@ -882,6 +891,23 @@ def compaction_sizes(runner: Runner, n: int, min_batch: int = MIN_BATCH) -> list
     return sizes
 
 
+#: ``run_batch(compact="auto")`` compiles the compacted sizes only where a full-size chunk
+#: takes at least this share of the full-size chunk's compile (session 22, cold, 256 runs
+#: on 2 host devices: ``random-search`` 0.35 s a chunk against 5 s of compile, 0.07, ran
+#: in 11.8 s compacting and 3.6 s not, its compacted sizes compiling beside it; the
+#: gradient reading, 0.21, and ``im-q-elm``, 0.26, each with its plain twin reusing the
+#: sizes, 39.4 against 46.3 s and 33.5 against 49.5 s)
+COMPACT_MIN_RATIO = 0.125
+
+
+def compaction_pays(chunk_s: float, compile_s: float) -> bool:
+    """Whether compiling the compacted sizes is worth it for a program whose full-size
+    chunk runs in ``chunk_s`` seconds and compiled in ``compile_s``: a compacted chunk
+    saves part of a full one for each chunk of the tail, a compile costs about what the
+    full size's did (:data:`COMPACT_MIN_RATIO`)."""
+    return chunk_s >= COMPACT_MIN_RATIO * compile_s
+
+
 def precompile_compactions(runner: Runner, state: RunState,
                            min_batch: int = MIN_BATCH) -> None:
     """Starts compiling, in the background, the chunk of every size :func:`run_batch` can
@@ -918,7 +944,10 @@ def run_batch(
     which are masked), so a long tail of slow runs does not pay for the finished ones.
     A run's result does not depend on the batch it is in, so this changes no result.
     The chunk of a compacted size compiles in the background once half the working batch
-    is done (unless :func:`precompile_compactions` started it earlier).
+    is done (unless :func:`precompile_compactions` started it earlier). ``compact="auto"``
+    (the sweep's): the compacted sizes are compiled only where the first chunk says it
+    pays (:func:`compaction_pays`, from its time and the recorded compile of its size),
+    and otherwise the batch shrinks only to sizes already compiled.
 
     The batch is padded to a multiple of ``runner.pad_multiple`` runs per device with
     runs that are done from the start (with a sharded runner, :func:`make_runner` over
@@ -933,7 +962,13 @@ def run_batch(
     if sharding is not None:
         state = jax.device_put(state, sharding)
     if runner.frozen is not None:
-        return _run_split(runner, state, n_runs, start_chunk, on_chunk, compact, min_batch)
+        return _run_split(runner, state, n_runs, start_chunk, on_chunk, bool(compact),
+                          min_batch)
+    # "auto": decided after the first chunk (compaction_pays); until then, and where it
+    # does not pay, only sizes already compiled are compacted to (a plain twin's, say)
+    auto = compact == "auto"
+    pays = None if auto else bool(compact)
+    compact = bool(compact)
     i = start_chunk
     p = runner.cfg.protocol
     max_chunks = -(-p.max_steps // p.chunk_steps)
@@ -955,7 +990,7 @@ def run_batch(
         done = np.asarray(cur.done)
         if done.all():
             break
-        if compact and idx.size >= 4 * min_batch and (~done).sum() <= idx.size // 2:
+        if pays and idx.size >= 4 * min_batch and (~done).sum() <= idx.size // 2:
             # half the working batch is done: the compaction to a quarter of it is near,
             # so its chunk compiles in the background while this batch runs on
             runner.precompile(cur, max(min_batch, idx.size // 4))
@@ -965,18 +1000,27 @@ def run_batch(
             while size // 4 >= max(min_batch, active.size):
                 size //= 4
             size = runner.padded_size(size)
+            if not pays and not runner.is_ready(size):
+                size = idx.size  # not compiled, and not worth compiling: stay
             if size < idx.size:
                 full = cur if full is None else _put_jit(full, idx, cur)
                 idx = np.concatenate([active, idx[done][: size - active.size]])
                 cur = _take_jit(full, idx)
                 if sharding is not None:
                     cur = jax.device_put(cur, sharding)
+        first = auto and pays is None
+        t0 = time.perf_counter()
         cur = runner.compile_for(cur)(cur, jnp.asarray(i, jnp.int32))
         # every device's shard finished before anything below (merged's slice, the
         # compaction's take, a caller's reductions) runs a cross-device collective: XLA:CPU
         # aborts a collective whose devices arrive more than 40 s apart, and a device with
         # more live runs (or fewer cores) can be that far behind (docs/scaling.md)
         jax.block_until_ready(cur)
+        if first:
+            took = (runner.compile_s or {}).get(runner.padded_size(idx.size))
+            pays = took is None or compaction_pays(time.perf_counter() - t0, took)
+            if pays:
+                precompile_compactions(runner, cur, min_batch)
         i += 1
         if on_chunk is not None:
             on_chunk(merged(), i)

@@ -571,6 +571,34 @@ def test_frozen_test_program_needs_a_learner_without_block_work(agent):
         cfg.protocol, test_program="learning"))).frozen is None
 
 
+@pytest.mark.parametrize("case", ["pays", "does-not-pay", "already-compiled"])
+def test_auto_compaction_compiles_smaller_sizes_only_where_they_pay(case, small_cfg,
+                                                                    monkeypatch):
+    """``run_batch(compact="auto")`` (the sweep's): after the first chunk it weighs the
+    chunk's time against the recorded compile (``compaction_pays``, here forced); where it
+    does not pay, the batch stays at its size unless a smaller one is compiled already
+    (a plain twin's). Either way every leaf of every run is the uncompacted run's."""
+    cfg = replace(small_cfg, protocol=replace(small_cfg.protocol, max_failures=40))
+    idx = list(range(16))
+    monkeypatch.setattr(P, "compaction_pays", lambda chunk_s, compile_s: case == "pays")
+    runner = P.make_runner(cfg)
+    if case == "already-compiled":
+        runner.compile_for(runner.init(_keys(idx[:8])))
+    calls = _counting(monkeypatch)
+    auto = P.run_batch(runner, _keys(idx), compact="auto", min_batch=2)
+    assert runner.compile_s[16] > 0  # the full size's compile, recorded
+    assert (min(b for _, b in calls) == 8) == (case != "does-not-pay"), calls
+    whole = P.run_batch(P.make_runner(cfg), _keys(idx), compact=False)
+    for a, b in zip(jax.tree.leaves(auto), jax.tree.leaves(whole), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_compaction_pays_where_a_chunk_is_dear_against_its_compile():
+    assert P.compaction_pays(1.7, 6.6) and P.compaction_pays(1.1, 5.2)  # im-q-elm, grad
+    assert not P.compaction_pays(0.35, 5.0)  # random-search, cold
+    assert P.compaction_pays(0.35, 1.6)  # random-search, its compile a cache read
+
+
 def test_compaction_sizes_stop_where_the_padding_allows_nothing_smaller(small_cfg):
     # a min_batch under the padding used to loop for ever (8 // 4 padded back to 8)
     runner = P.make_runner(small_cfg)
