@@ -1056,13 +1056,12 @@ def _run_split(runner: Runner, state: RunState, n_runs: int, i: int, on_chunk,
     most of them, padded with runs the program masks (finished ones, then the other
     phase's). A run that passes its training trial or commits waits out the chunk in the
     learning program, one whose frozen stretch ends with a fall in the frozen program;
-    either goes on from its
-    own step count (the ``"learn"`` draws), so that its result is the same whatever the
-    batch, the device count or the moment a program is ready (tests/imqelm_jax/
-    test_protocol.py). A size is used once its program is ready (compiled, or compiled in
-    the background: by :func:`precompile_compactions`, or here once the runs it would
-    hold are half its next larger size); the runs in a test trial wait while no frozen
-    program is."""
+    either goes on from its own step count (the ``"learn"`` draws), so that its result is
+    the same whatever the batch, the device count or the moment a program is ready
+    (tests/imqelm_jax/test_protocol.py). A size is used once its program is ready
+    (compiled, or compiled in the background: by :func:`precompile_compactions`, or here
+    once the runs it would hold are half its next larger size); the runs in a frozen
+    stretch wait while no frozen program is."""
     frozen = runner.frozen
     sharding = runner.sharding
     n = int(state.done.shape[0])
