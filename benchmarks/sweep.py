@@ -228,6 +228,8 @@ def start_compile_cache(text: str) -> str | None:
     folder in use, or None."""
     from imqelm_jax import host
 
+    if text is None and os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        return host.use_compile_cache(None)  # the user's cache: no default folder made
     return host.use_compile_cache(check_compile_cache(text))
 
 

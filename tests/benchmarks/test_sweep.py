@@ -131,6 +131,11 @@ def test_a_default_compile_cache_that_cannot_be_made_leaves_the_job_without_one(
     assert sweep.check_compile_cache("off") is None
     with pytest.raises(sweep.UsageError, match="--compile-cache"):
         sweep.check_compile_cache(str(tmp_path / "file"))
+    # JAX_COMPILATION_CACHE_DIR set (as here, tests/conftest.py): it is used, and the
+    # default folder is not even made
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "unused"))
+    assert sweep.start_compile_cache(None) == os.environ["JAX_COMPILATION_CACHE_DIR"]
+    assert not (tmp_path / "unused").exists()
 
 
 def test_the_compile_cache_fills_once_and_a_warm_sweep_gives_the_same_runs(tmp_path):
