@@ -222,12 +222,17 @@ def check_compile_cache(text: str | None) -> str | None:
     return str(path)
 
 
-def start_compile_cache(text: str) -> str | None:
+def start_compile_cache(text: str | None, start: bool = True) -> str | None:
     """Before the first compile: the cache ``--compile-cache`` names (checked by
     :func:`check_compile_cache`), unless ``JAX_COMPILATION_CACHE_DIR`` is set. Returns the
-    folder in use, or None."""
+    folder in use, or None. ``start`` False (``--check``): the folder a run would use,
+    nothing created or switched on."""
     from imqelm_jax import host
 
+    if not start:
+        text = text or host.default_compile_cache()
+        return os.environ.get("JAX_COMPILATION_CACHE_DIR") or (
+            None if text == "off" else str(_folder("--compile-cache", text)))
     if text is None and os.environ.get("JAX_COMPILATION_CACHE_DIR"):
         return host.use_compile_cache(None)  # the user's cache: no default folder made
     return host.use_compile_cache(check_compile_cache(text))
@@ -1005,13 +1010,7 @@ def main(argv=None) -> int:
         args.frozen = check_frozen_options(args, cfgs)
         if not args.check:
             start_host_devices(args.devices, n_runs)
-            args.compile_cache = start_compile_cache(args.compile_cache)
-        else:  # what a run would use, nothing created
-            from imqelm_jax import host
-
-            text = args.compile_cache or host.default_compile_cache()
-            args.compile_cache = os.environ.get("JAX_COMPILATION_CACHE_DIR") or (
-                None if text == "off" else str(_folder("--compile-cache", text)))
+        args.compile_cache = start_compile_cache(args.compile_cache, start=not args.check)
         every, devices, out, previous, previous_cfgs = check_run_options(args, cfgs, n_runs)
     except (C.ConfigError, UsageError) as e:
         print(f"error: {e}", file=sys.stderr)
