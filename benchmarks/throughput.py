@@ -22,7 +22,11 @@ Measures, in one process, for each learner of ``--algos`` (default: the default 
     steps (best of 3), with the same protocol limits as (a): ``benchmarks.numpy_imqelm``
     for the closed-form learner (``im-q-elm``, ``q-elm``, ``random-search``) and
     ``benchmarks.numpy_reference`` for the discrete-action Q reading (``im-q-discrete``,
-    ``q-discrete``); the gradient readings have none.
+    ``q-discrete``); the gradient readings have none;
+(d) the paper preset learner's closed-form solves alone (two LSTD Sherman-Morrison steps
+    of the evaluation ELM and two RLS steps of the action ELM a step, with the mirror;
+    :func:`measure_update_ceiling`), at every seed count: what the learning loop's
+    agent-steps/s can at most be, since it does these and more at every step.
 
 On a host with several devices (a CPU-only host is split into one host device per core
 before JAX starts, as the sweep does: ``imqelm_jax/host.py``) (a) is also timed sharded
@@ -38,9 +42,11 @@ rollout, at 1024 seeds on one device) and, with ``--json FILE``, writes ``algori
 ``speedup_vs_numpy`` and ``fraction_of_env_only`` (at the reference seed count; the
 ``*_by_seeds`` keys hold every seed count), ``by_algorithm`` (the same figures for every
 learner measured; ``speedup_vs_numpy`` null without a NumPy reference), with the settings
-and the machine. ``--profile`` times the parts of a block of the paper preset's learner
-(act, env step, observe, on_failure, the protocol's bookkeeping; see
-:func:`profile_block`).
+and the machine; ``update_ceiling`` holds (d), and ``targets`` says whether the 1/3 of
+env-only is within its reach (``fraction_of_env_only_ceiling``,
+``fraction_of_env_only_reachable``). ``--profile`` times the parts of a block of the
+paper preset's learner (act, env step, observe, on_failure, the protocol's bookkeeping;
+see :func:`profile_block`).
 """
 
 from __future__ import annotations
@@ -245,6 +251,73 @@ def measure_env_only(n_seeds: int, steps: int, seed: int = 0, repeats: int = 3) 
         best = min(best, time.perf_counter() - t1)
     return {"seeds": n_seeds, "steps": steps, "run_s": best, "compile_s": compile_s,
             "steps_per_s": n_seeds * steps / best}
+
+
+def measure_update_ceiling(n_seeds: int, steps: int, seed: int = 0, repeats: int = 3) -> dict:
+    """(d): the paper preset learner's closed-form solves alone, the arithmetic no step of
+    it can skip: for the transition and, with ``agent.mirror``, its mirror, one recursive
+    LSTD step of the evaluation ELM (:func:`imqelm_jax.imqelm.lstd_update`: the (2k, 2k)
+    Sherman-Morrison update and the fixed point ``A^-1 b``, the weights moved by kappa
+    toward it) and one rank-one RLS step of the action ELM
+    (:func:`imqelm_jax.elm.rls_update_one`), at the preset's forgetting factors, vmapped
+    over ``n_seeds`` runs and scanned over ``steps`` steps, as in the learner. Their
+    regressors are drawn beforehand (a 64-step block, cycled; features in (-1, 1) with
+    the constant 1, as the ELMs' are), so that nothing else is timed: no features, no
+    env, no finite check, no protocol. The learning loop does all of this and more at
+    every step, so its agent-steps/s cannot exceed this one's (the ceiling that
+    ``targets`` weighs the 1/3 of env-only against)."""
+    import jax
+    import jax.numpy as jnp
+
+    from imqelm_jax import elm, imqelm
+
+    cfg = learning_config(steps, 64).agent
+    k, block = cfg.n_hidden + 1, 64
+    sides = 2 if cfg.mirror else 1
+    reps = max(1, -(-steps // block))
+    ks = jax.random.split(jax.random.PRNGKey(seed), 6)
+
+    def feats(key):
+        h = jax.random.uniform(key, (n_seeds, block, sides, k), jnp.float32, -1.0, 1.0)
+        return h.at[..., -1].set(1.0)
+
+    gap = jax.random.uniform(ks[2], (n_seeds, block, sides), jnp.float32, -1.0, 1.0)
+    z = imqelm.phi(feats(ks[0]), gap)
+    v = z - cfg.gamma * imqelm.phi(feats(ks[1]), jnp.zeros_like(gap))
+    r = jax.random.uniform(ks[3], (n_seeds, block, sides), jnp.float32, -1.0, 1.0)
+    h_a = feats(ks[4])
+    target = jax.random.uniform(ks[5], (n_seeds, block, sides), jnp.float32, -1.0, 1.0)
+
+    def run(z, v, r, h_a, target):  # one run, unbatched
+        carry = (elm.rls_init(2 * k, 1, cfg.ridge), jnp.zeros((2 * k,), jnp.float32),
+                 elm.rls_init(k, 1, cfg.ridge))
+
+        def one(c, x):
+            q, w, a = c
+            for side in range(sides):
+                zs, vs, rs, hs, ts = (y[side] for y in x)
+                q, fixed = imqelm.lstd_update(q, zs, vs, rs, cfg.critic_forgetting)
+                w = w + cfg.kappa * (fixed - w)
+                a = elm.rls_update_one(a, hs, ts[None], cfg.actor_forgetting)
+            return (q, w, a), None
+
+        def rep(c, _):
+            return jax.lax.scan(one, c, (z, v, r, h_a, target))[0], None
+
+        return jax.lax.scan(rep, carry, None, length=reps)[0]
+
+    f = jax.jit(jax.vmap(run))
+    t0 = time.perf_counter()
+    f = f.lower(z, v, r, h_a, target).compile()
+    compile_s = time.perf_counter() - t0
+    best = math.inf
+    for _ in range(repeats):
+        t1 = time.perf_counter()
+        jax.block_until_ready(f(z, v, r, h_a, target))
+        best = min(best, time.perf_counter() - t1)
+    return {"seeds": n_seeds, "steps": reps * block, "solves_per_step": 2 * sides,
+            "run_s": best, "compile_s": compile_s,
+            "steps_per_s": n_seeds * reps * block / best}
 
 
 def measure_numpy(steps: int, seed: int = 0, repeats: int = 3, algo: str | None = None):
@@ -524,11 +597,12 @@ def algorithm_figures(learning: dict, env_only: dict, numpy_ref: dict | None,
 
 def build_results(learning: dict, env_only: dict, numpy_ref: dict, seeds: list[int],
                   sharded: dict | None = None, algorithm: str | None = None,
-                  others: dict | None = None) -> dict:
+                  others: dict | None = None, ceiling: dict | None = None) -> dict:
     """``learning``, ``numpy_ref``, ``sharded`` ({seeds: (a) over all local devices}, when
     there are several): the paper preset's learner ``algorithm``'s; ``others``: {learner:
-    (learning, numpy_ref or None, sharded or None)} for the rest. The targets are the
-    paper preset's learner's, on one device, against its one-core NumPy reference."""
+    (learning, numpy_ref or None, sharded or None)} for the rest; ``ceiling`` ({seeds:
+    :func:`measure_update_ceiling`}, or None). The targets are the paper preset's
+    learner's, on one device, against its one-core NumPy reference."""
     algorithm = main_algorithm() if algorithm is None else algorithm
     ref = _ref_seeds(seeds)
     main = algorithm_figures(learning, env_only, numpy_ref, seeds, sharded)
@@ -539,6 +613,20 @@ def build_results(learning: dict, env_only: dict, numpy_ref: dict, seeds: list[i
         fig.pop("details")
     speed, frac = main["speedup_vs_numpy"], main["fraction_of_env_only"]
     env = {str(n): env_only[n]["steps_per_s"] for n in seeds}
+    ceil = None
+    if ceiling:
+        rate = {str(n): ceiling[n]["steps_per_s"] for n in seeds}
+        cfrac = {k: _ratio(v, env[k]) for k, v in rate.items()}
+        ceil = {"steps_per_s": rate, "steps_per_s_ref": rate[str(ref)],
+                "fraction_of_env_only": cfrac[str(ref)],
+                "fraction_of_env_only_by_seeds": cfrac,
+                "solves_per_step": ceiling[ref]["solves_per_step"]}
+    targets_ceiling = {} if ceil is None else {
+        # the learning loop cannot be faster than its solves alone: a target above their
+        # fraction is out of reach of this learner's arithmetic on this host
+        "fraction_of_env_only_ceiling": ceil["fraction_of_env_only"],
+        "fraction_of_env_only_reachable": bool(
+            ceil["fraction_of_env_only"] >= TARGET_FRACTION_OF_ENV_ONLY)}
     return {
         "algorithm": algorithm,
         "reference_seeds": ref,
@@ -558,12 +646,15 @@ def build_results(learning: dict, env_only: dict, numpy_ref: dict, seeds: list[i
             "fraction_of_env_only": TARGET_FRACTION_OF_ENV_ONLY,
             "speedup_vs_numpy_met": bool(speed >= TARGET_SPEEDUP_VS_NUMPY),
             "fraction_of_env_only_met": bool(frac >= TARGET_FRACTION_OF_ENV_ONLY),
+            **targets_ceiling,
         },
+        "update_ceiling": ceil,
         "sharded": main["sharded"],
         "by_algorithm": by_algorithm,
         "details": {
             "learning": {str(n): learning[n] for n in seeds},
             "env_only": {str(n): env_only[n] for n in seeds},
+            "update_ceiling": None if not ceiling else {str(n): ceiling[n] for n in seeds},
             "numpy_reference": numpy_ref,
             "by_algorithm": {name: {"learning": {str(n): lr[n] for n in seeds},
                                     "numpy_reference": npr,
@@ -593,6 +684,12 @@ def format_table(res: dict) -> str:
                              k, f"{v:,.0f}",
                              _x(_ratio(v, fig["numpy_reference_steps_per_s"])),
                              f"{_ratio(v, res['env_only_steps_per_s_by_seeds'][k]):.4f}"))
+    ceil = res.get("update_ceiling")
+    if ceil:
+        for k, v in ceil["steps_per_s"].items():
+            rows.append((f"closed-form solves alone: {res['algorithm']} "
+                         f"({ceil['solves_per_step']} a step)", k, f"{v:,.0f}", "-",
+                         f"{ceil['fraction_of_env_only_by_seeds'][k]:.4f}"))
     for k, v in res["env_only_steps_per_s_by_seeds"].items():
         rows.append(("env-only rollout (jit, LQR policy)", k, f"{v:,.0f}", "-", "1"))
     for name, fig in res["by_algorithm"].items():
@@ -611,6 +708,13 @@ def format_table(res: dict) -> str:
                  f"({_x(res['speedup_vs_numpy'])}); >= 1/{1 / TARGET_FRACTION_OF_ENV_ONLY:.0f} "
                  f"of env-only: {'met' if t['fraction_of_env_only_met'] else 'NOT met'} "
                  f"({res['fraction_of_env_only']:.4f})")
+    if "fraction_of_env_only_ceiling" in t:
+        c = t["fraction_of_env_only_ceiling"]
+        lines.append(f"ceiling: its closed-form solves alone run at {c:.4f} of env-only, so "
+                     f"the 1/{1 / TARGET_FRACTION_OF_ENV_ONLY:.0f} is "
+                     + ("within reach of its arithmetic" if t["fraction_of_env_only_reachable"]
+                        else f"{TARGET_FRACTION_OF_ENV_ONLY / c:.1f}x above what its "
+                             "arithmetic alone reaches on this host"))
     return "\n".join(lines)
 
 
@@ -678,14 +782,17 @@ def main(argv=None) -> int:
             print(f"NumPy reference: {algo} ...", file=sys.stderr, flush=True)
         numpy_ref = measure_numpy(args.numpy_steps, args.seed, algo=algo)
         measured[algo] = (learning, numpy_ref, sharded)
-    env_only = {}
+    env_only, ceiling = {}, {}
     for n in seeds:
         print(f"env-only rollout, {n} seeds ...", file=sys.stderr, flush=True)
         env_only[n] = measure_env_only(n, args.env_steps, args.seed)
+        print(f"closed-form solves alone, {n} seeds ...", file=sys.stderr, flush=True)
+        ceiling[n] = measure_update_ceiling(n, args.env_steps, args.seed)
 
     main_algo = algos[0]
     learning, numpy_ref, sharded = measured.pop(main_algo)
-    res = build_results(learning, env_only, numpy_ref, seeds, sharded, main_algo, measured)
+    res = build_results(learning, env_only, numpy_ref, seeds, sharded, main_algo, measured,
+                        ceiling=ceiling)
     res["settings"] = {"seeds": seeds, "algos": algos, "steps": args.steps,
                        "chunk_steps": args.chunk_steps, "warmup_chunks": args.warmup_chunks,
                        "env_steps": args.env_steps, "numpy_steps": args.numpy_steps,

@@ -582,6 +582,21 @@ def _improved(u_now, f_s, abar, cfg: IMQELMConfig, se=None):
     return jnp.clip(a_star, -cfg.actor_clip, cfg.actor_clip)
 
 
+def lstd_update(rls: elm.RLSState, z, v, r_eff, forgetting):
+    """One step of recursive LSTD (eqs. 4, 5; Bradtke & Barto 1996) on the evaluation
+    ELM's solve: ``A <- forgetting A + z v^T``, ``b <- forgetting b + z r_eff``, with
+    ``rls.p`` = A^-1 updated by Sherman-Morrison and ``rls.beta`` = b (2k, 1). ``z``: the
+    regressor (LSTD(lambda): its eligibility trace), ``v = phi(s, a) - gamma phi(s')``.
+    Returns the new state and the fixed point A^-1 b. The arithmetic every step of the
+    closed-form learner does (``benchmarks.throughput`` times it alone: the ceiling of
+    the learning loop)."""
+    inv = rls.p / forgetting
+    iu, vi = elm.matvec(inv, z), elm.vecmat(v, inv)
+    inv = inv - jnp.outer(iu, vi * (1.0 / (1.0 + jnp.sum(vi * z))))
+    b = forgetting * rls.beta[:, 0] + z * r_eff
+    return elm.RLSState(beta=b[:, None], p=inv), elm.matvec(inv, b)
+
+
 def _learn(state: IMQELMState, obs, level, r_ex, next_obs, terminal, cfg: IMQELMConfig,
            side: int = 0):
     """One recursive closed-form solve of each ELM for the transition ``(s, a, r, s')``
@@ -623,7 +638,6 @@ def _learn(state: IMQELMState, obs, level, r_ex, next_obs, terminal, cfg: IMQELM
         x_next = phi(q_features(state.q, next_obs, abar_n, cfg), jnp.zeros(()))
         x_next = jnp.where(terminal, 0.0, x_next)
         r_eff = big_r + jnp.where(terminal, cfg.gamma * v_fall, 0.0)
-        inv = state.q_rls.p / c_forget
         v = x_sa - cfg.gamma * x_next
         # LSTD(lambda): A += z v^T, b += z R with the trace z in place of phi
         z = x_sa
@@ -632,11 +646,8 @@ def _learn(state: IMQELMState, obs, level, r_ex, next_obs, terminal, cfg: IMQELM
             # the trial ends with a fall: its trace with it
             state = state._replace(trace=state.trace.at[side].set(
                 jnp.where(terminal, 0.0, z)))
-        iu, vi = elm.matvec(inv, z), elm.vecmat(v, inv)
-        inv = inv - jnp.outer(iu, vi * (1.0 / (1.0 + jnp.sum(vi * z))))
-        b = c_forget * state.q_rls.beta[:, 0] + z * r_eff
-        q_rls = elm.RLSState(beta=b[:, None], p=inv)
-        q = state.q._replace(beta=q_beta(vec + cfg.kappa * (elm.matvec(inv, b) - vec), k))
+        q_rls, fixed = lstd_update(state.q_rls, z, v, r_eff, c_forget)
+        q = state.q._replace(beta=q_beta(vec + cfg.kappa * (fixed - vec), k))
 
     # the improved action at s_t, read off the updated evaluation ELM (eq. 8)
     # (the action ELM has not changed, so abar(s) is the one above: not computed again)

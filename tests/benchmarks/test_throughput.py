@@ -40,6 +40,16 @@ def test_throughput_writes_the_json_keys(tmp_path, capsys):
     assert all(_positive(r) for r in rates)
     assert doc["speedup_vs_numpy"] == pytest.approx(rates[0] / rates[2])
     assert doc["fraction_of_env_only"] == pytest.approx(rates[0] / rates[1])
+    # the ceiling: the paper learner's solves alone, against the same env-only rollout
+    ceil = doc["update_ceiling"]
+    assert ceil["solves_per_step"] == 4 and set(ceil["steps_per_s"]) == {"8"}
+    assert _positive(ceil["steps_per_s_ref"])
+    assert ceil["fraction_of_env_only"] == pytest.approx(
+        ceil["steps_per_s_ref"] / doc["env_only_steps_per_s"])
+    t = doc["targets"]
+    assert t["fraction_of_env_only_ceiling"] == ceil["fraction_of_env_only"]
+    assert t["fraction_of_env_only_reachable"] == (ceil["fraction_of_env_only"] >= 1 / 3)
+    assert doc["details"]["update_ceiling"]["8"]["steps"] == 64
     learning = doc["details"]["learning"]["8"]
     assert learning["algorithm"] == "im-q-elm"
     # every run stayed active while timed, and only its real steps were counted
@@ -74,6 +84,7 @@ def test_throughput_writes_the_json_keys(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "learning loop: im-q-elm" in out and "NumPy reference: im-q-elm" in out
     assert "learning loop: elm-ac-grad" in out and "targets for im-q-elm" in out
+    assert "closed-form solves alone: im-q-elm (4 a step)" in out and "ceiling:" in out
 
 
 def test_the_paper_learner_is_always_first():

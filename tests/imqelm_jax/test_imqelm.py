@@ -77,6 +77,26 @@ def test_recursive_lstd_equals_the_batch_fixed_point(lam):
         assert np.max(np.abs(one_step - want)) > 0.05
 
 
+def test_lstd_update_is_the_forgetting_lstd_solve():
+    """``lstd_update`` (the step ``_learn`` makes and ``benchmarks.throughput`` times alone)
+    after n steps from ``P_0 = I / ridge``: A^-1 and A^-1 b of ``A = ridge f^n I + sum_i
+    f^(n-1-i) z_i v_i^T``, ``b = sum_i f^(n-1-i) z_i r_i``."""
+    rng = np.random.default_rng(3)
+    n, k, f, ridge = 40, 6, 0.99, 2.0
+    z, v, r = rng.uniform(-1, 1, (n, k)), rng.uniform(-1, 1, (n, k)), rng.uniform(-1, 1, n)
+    rls = elm.rls_init(k, 1, ridge)
+    for i in range(n):
+        rls, fixed = imqelm.lstd_update(rls, jnp.asarray(z[i], jnp.float32),
+                                        jnp.asarray(v[i], jnp.float32),
+                                        jnp.asarray(r[i], jnp.float32), f)
+    w = f ** np.arange(n - 1, -1, -1)
+    a = ridge * f**n * np.eye(k) + (z * w[:, None]).T @ v
+    b = (z * w[:, None]).T @ r
+    np.testing.assert_allclose(rls.p, np.linalg.inv(a), rtol=1e-3, atol=1e-4)
+    np.testing.assert_allclose(rls.beta[:, 0], b, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(fixed, np.linalg.solve(a, b), rtol=1e-3, atol=1e-4)
+
+
 def test_lstd_lambda_traces_restart_with_each_trial_and_draw():
     """A fall clears the trace it ends (and the mirror's), as do end_trial and redraw:
     the next trial's first update regresses on its own features alone."""
