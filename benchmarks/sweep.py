@@ -1001,6 +1001,7 @@ def _comparisons(per_runs: dict, cfg) -> dict:
 
 
 def main(argv=None) -> int:
+    t_start = time.perf_counter()
     from imqelm_jax import config as C
 
     # every check before anything is compiled or written, so bad input fails in milliseconds
@@ -1028,7 +1029,7 @@ def main(argv=None) -> int:
     try:
         with _Signals() as stop:
             return _sweep(args, n_runs, cfgs, every, devices, out, previous, previous_cfgs,
-                          stop)
+                          stop, t_start)
     except Interrupted as e:
         name = signal.Signals(e.signum).name
         print(f"interrupted by {name}{e.where}; resume with: {again}", file=sys.stderr)
@@ -1038,7 +1039,23 @@ def main(argv=None) -> int:
         return 1
 
 
-def _sweep(args, n_runs, cfgs, every, devices, out, previous, previous_cfgs, stop) -> int:
+def process_times(t_start: float) -> dict:
+    """The job's wall seconds since ``t_start`` (``time.perf_counter``) and this process's
+    CPU seconds (user and system, every thread, since it started: the imports too), with
+    the host's core count: what the cold and the cached sweep cost the machine (their
+    difference in CPU is mostly compilation; docs/performance.md)."""
+    import resource
+
+    use = resource.getrusage(resource.RUSAGE_SELF)
+    wall = time.perf_counter() - t_start
+    cpu = use.ru_utime + use.ru_stime
+    cores = os.cpu_count() or 1
+    return {"wall_s": wall, "cpu_s": cpu, "cores": cores,
+            "cores_busy": cpu / wall if wall > 0 else math.nan}
+
+
+def _sweep(args, n_runs, cfgs, every, devices, out, previous, previous_cfgs, stop,
+           t_start: float | None = None) -> int:
     import jax
 
     from imqelm_jax import config as C
@@ -1154,6 +1171,11 @@ def _sweep(args, n_runs, cfgs, every, devices, out, previous, previous_cfgs, sto
         doc["figures"] = [os.path.relpath(f, out) for f in make_figures(out)]
         write_json(out / "results.json", doc)
         print(f"wrote {len(doc['figures'])} figure files to {out / 'figures'}")
+    if t_start is not None:
+        doc["timing"] = tm = process_times(t_start)
+        write_json(out / "results.json", doc)
+        print(f"sweep: {tm['wall_s']:.1f} s wall, {tm['cpu_s']:.1f} s CPU "
+              f"({tm['cores_busy']:.2f} of {tm['cores']} cores busy)")
     print(f"\nwrote {out / 'results.json'}")
     return 0
 

@@ -31,6 +31,12 @@ def test_sweep_writes_results_json(tmp_path, capsys):
     assert "im-q-discrete minus q-discrete" in doc["comparisons"]
     out = capsys.readouterr().out
     assert "paper: IM-Q-ELM" in out and "im-q-discrete" in out
+    # the whole job's wall and CPU seconds (this process's, its imports included)
+    tm = doc["timing"]
+    assert tm["cores"] == os.cpu_count() and 0 < tm["wall_s"] and 0 < tm["cpu_s"]
+    assert tm["wall_s"] >= sum(r["wall_s"] for r in algos.values())
+    assert tm["cores_busy"] == pytest.approx(tm["cpu_s"] / tm["wall_s"])
+    assert f"s CPU ({tm['cores_busy']:.2f} of {tm['cores']} cores busy)" in out
     # the frozen evaluation (issue 14): settle time from theta0 = 0.1 rad at rest, chatter
     assert doc["frozen_eval"] == {"theta0_rad": 0.1, "horizon_s": 10.0, "steps": 1000,
                                   "chatter_trials": 8, "chatter_seed": 1}
