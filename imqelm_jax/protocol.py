@@ -22,6 +22,7 @@ run i's own counters, run i's result does not depend on the batch it is in. With
 from __future__ import annotations
 
 import dataclasses
+import threading
 import time
 from typing import Any, NamedTuple
 
@@ -652,8 +653,10 @@ class Runner(NamedTuple):
     #: with ``frozen``, the jitted :func:`frozen_now` of every run of a batch: which
     #: program steps each run next
     frozen_now: Any = None
-    #: batch size -> seconds its chunk took to lower and compile (a cache read, where
-    #: JAX's persistent cache holds it): what ``run_batch(compact="auto")`` weighs
+    #: batch size -> seconds its chunk took to lower and compile; where JAX's persistent
+    #: cache held it, the read plus the compile time the cache stored with it (what it
+    #: saved), so that the figure is the same cold and warm: what
+    #: ``run_batch(compact="auto")`` weighs a compacted size's compile by
     compile_s: dict | None = None
 
     def is_ready(self, b: int) -> bool:
@@ -670,10 +673,18 @@ class Runner(NamedTuple):
                                            sharding=self.sharding), state)
 
     def _compile(self, spec):
+        _listen_for_cache_hits()
         t0 = time.perf_counter()
-        out = self.chunk.lower(spec, jnp.asarray(0, jnp.int32)).compile()
+        _CACHE_SAVED.on, _CACHE_SAVED.s = True, 0.0
+        try:
+            out = self.chunk.lower(spec, jnp.asarray(0, jnp.int32)).compile()
+        finally:
+            _CACHE_SAVED.on = False
         if self.compile_s is not None:
-            self.compile_s[int(jax.tree.leaves(spec)[0].shape[0])] = time.perf_counter() - t0
+            # a program read from the persistent cache is counted at what its compile
+            # cost when it was stored: a size compiled next may not be in the cache
+            self.compile_s[int(jax.tree.leaves(spec)[0].shape[0])] = (
+                time.perf_counter() - t0 + _CACHE_SAVED.s)
         return out
 
     def compile_for(self, state: RunState):
@@ -699,6 +710,29 @@ class Runner(NamedTuple):
             return
         # the shapes are read now: the chunk about to run donates the state's buffers
         self.pending[b] = _compile_pool().submit(self._compile, self._spec(state, b))
+
+
+#: per thread: while :meth:`Runner._compile` runs (``on``), the seconds JAX's persistent
+#: cache reports it saved (``s``: the stored program's compile time less the read)
+_CACHE_SAVED = threading.local()
+_LISTENING = False
+
+
+def _on_cache_saved(event: str, secs: float, **_) -> None:
+    if event == CACHE_SAVED_EVENT and getattr(_CACHE_SAVED, "on", False):
+        _CACHE_SAVED.s += secs
+
+
+#: the ``jax.monitoring`` duration event of a persistent-cache hit
+CACHE_SAVED_EVENT = "/jax/compilation_cache/compile_time_saved_sec"
+
+
+def _listen_for_cache_hits() -> None:
+    """Registers :func:`_on_cache_saved` with ``jax.monitoring``, once per process."""
+    global _LISTENING
+    if not _LISTENING:
+        jax.monitoring.register_event_duration_secs_listener(_on_cache_saved)
+        _LISTENING = True
 
 
 _POOL = None

@@ -599,6 +599,30 @@ def test_compaction_pays_where_a_chunk_is_dear_against_its_compile():
     assert P.compaction_pays(0.35, 1.6)  # random-search, its compile a cache read
 
 
+def test_a_compile_read_from_the_cache_is_weighed_at_the_compile_it_saved():
+    """``Runner.compile_s`` (what ``compact="auto"`` weighs a compacted size's compile by)
+    adds the compile time a persistent-cache hit reports it saved, so that a warm job
+    decides as a cold one does (a compacted size may not be in the cache: session 23's
+    first warm sweep compiled random-search's cold, 9.8 s of run against 2.5); an event
+    of another compile than the runner's is not counted."""
+    class Lowered:
+        def compile(self):
+            jax.monitoring.record_event_duration_secs(P.CACHE_SAVED_EVENT, 5.0)
+            return "executable"
+
+    class Chunk:
+        def lower(self, spec, i):
+            return Lowered()
+
+    runner = P.Runner(init=None, chunk=Chunk(), cfg=None, compiled={}, compile_s={})
+    spec = jax.ShapeDtypeStruct((16,), jnp.float32)
+    assert runner._compile(spec) == "executable"
+    assert 5.0 <= runner.compile_s[16] < 6.0
+    jax.monitoring.record_event_duration_secs(P.CACHE_SAVED_EVENT, 7.0)  # outside
+    runner._compile(jax.ShapeDtypeStruct((8,), jnp.float32))
+    assert 5.0 <= runner.compile_s[8] < 6.0
+
+
 def test_compaction_sizes_stop_where_the_padding_allows_nothing_smaller(small_cfg):
     # a min_batch under the padding used to loop for ever (8 // 4 padded back to 8)
     runner = P.make_runner(small_cfg)
