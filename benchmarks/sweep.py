@@ -1055,7 +1055,7 @@ def process_times(t_start: float) -> dict:
 
 
 def _sweep(args, n_runs, cfgs, every, devices, out, previous, previous_cfgs, stop,
-           t_start: float | None = None) -> int:
+           t_start: float) -> int:
     import jax
 
     from imqelm_jax import config as C
@@ -1171,11 +1171,10 @@ def _sweep(args, n_runs, cfgs, every, devices, out, previous, previous_cfgs, sto
         doc["figures"] = [os.path.relpath(f, out) for f in make_figures(out)]
         write_json(out / "results.json", doc)
         print(f"wrote {len(doc['figures'])} figure files to {out / 'figures'}")
-    if t_start is not None:
-        doc["timing"] = tm = process_times(t_start)
-        write_json(out / "results.json", doc)
-        print(f"sweep: {tm['wall_s']:.1f} s wall, {tm['cpu_s']:.1f} s CPU "
-              f"({tm['cores_busy']:.2f} of {tm['cores']} cores busy)")
+    doc["timing"] = tm = process_times(t_start)
+    write_json(out / "results.json", doc)
+    print(f"sweep: {tm['wall_s']:.1f} s wall, {tm['cpu_s']:.1f} s CPU "
+          f"({tm['cores_busy']:.2f} of {tm['cores']} cores busy)")
     print(f"\nwrote {out / 'results.json'}")
     return 0
 

@@ -673,7 +673,6 @@ class Runner(NamedTuple):
                                            sharding=self.sharding), state)
 
     def _compile(self, spec):
-        _listen_for_cache_hits()
         t0 = time.perf_counter()
         _CACHE_SAVED.on, _CACHE_SAVED.s = True, 0.0
         try:
@@ -712,10 +711,11 @@ class Runner(NamedTuple):
         self.pending[b] = _compile_pool().submit(self._compile, self._spec(state, b))
 
 
+#: the ``jax.monitoring`` duration event of a persistent-cache hit
+CACHE_SAVED_EVENT = "/jax/compilation_cache/compile_time_saved_sec"
 #: per thread: while :meth:`Runner._compile` runs (``on``), the seconds JAX's persistent
 #: cache reports it saved (``s``: the stored program's compile time less the read)
 _CACHE_SAVED = threading.local()
-_LISTENING = False
 
 
 def _on_cache_saved(event: str, secs: float, **_) -> None:
@@ -723,16 +723,9 @@ def _on_cache_saved(event: str, secs: float, **_) -> None:
         _CACHE_SAVED.s += secs
 
 
-#: the ``jax.monitoring`` duration event of a persistent-cache hit
-CACHE_SAVED_EVENT = "/jax/compilation_cache/compile_time_saved_sec"
-
-
-def _listen_for_cache_hits() -> None:
-    """Registers :func:`_on_cache_saved` with ``jax.monitoring``, once per process."""
-    global _LISTENING
-    if not _LISTENING:
-        jax.monitoring.register_event_duration_secs_listener(_on_cache_saved)
-        _LISTENING = True
+# registered once, at import: a first registration from two compiling threads at once
+# could register it twice and count every saving double
+jax.monitoring.register_event_duration_secs_listener(_on_cache_saved)
 
 
 _POOL = None
