@@ -14,3 +14,48 @@ def small_cfg():
         protocol=replace(cfg.protocol, success_steps=300, max_failures=12, chunk_steps=256,
                          trace_steps=64, max_steps=20_000, test_trials=0),
     )
+
+
+class _Runs:
+    """Helpers of the protocol's and the runner's tests: batches of runs from keys."""
+
+    @staticmethod
+    def keys(idx):
+        """The run keys of seeds ``idx`` (folded into one base key)."""
+        import jax
+        import jax.numpy as jnp
+
+        base = jax.random.PRNGKey(7)
+        return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.asarray(idx))
+
+    @classmethod
+    def run(cls, cfg, idx):
+        """(summary, final state) of the runs of seeds ``idx`` under ``cfg``."""
+        from imqelm_jax import protocol as P
+        from imqelm_jax import runner as R
+
+        st = R.run_batch(R.make_runner(cfg), cls.keys(idx))
+        return P.summarize_runs(st, cfg, 0.01), st
+
+    @staticmethod
+    def rows(st, pos):
+        """Every leaf of a batched state at batch positions ``pos``."""
+        import jax
+        import numpy as np
+
+        return [np.asarray(x)[pos] for x in jax.tree.leaves(st)]
+
+    @classmethod
+    def assert_same(cls, st_a, pos_a, st_b, pos_b):
+        """The runs at ``pos_a`` of ``st_a`` equal those at ``pos_b`` of ``st_b``, bit for
+        bit, in every leaf."""
+        import numpy as np
+
+        for a, b in zip(cls.rows(st_a, pos_a), cls.rows(st_b, pos_b), strict=True):
+            np.testing.assert_array_equal(a, b)
+
+
+@pytest.fixture
+def runs():
+    """:class:`_Runs`: keys, runs and bit-for-bit comparisons of batched runs."""
+    return _Runs

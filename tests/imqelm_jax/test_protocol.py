@@ -10,40 +10,20 @@ from imqelm_jax import protocol as P
 from imqelm_jax import runner as R
 
 
-def _keys(idx):
-    base = jax.random.PRNGKey(7)
-    return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.asarray(idx))
-
-
-def _run(cfg, idx):
-    runner = R.make_runner(cfg)
-    st = R.run_batch(runner, _keys(idx))
-    return P.summarize_runs(st, cfg, 0.01), st
-
-
-def _rows(st, pos):
-    return [np.asarray(x)[pos] for x in jax.tree.leaves(st)]
-
-
-def _assert_same_runs(st_a, pos_a, st_b, pos_b):
-    for a, b in zip(_rows(st_a, pos_a), _rows(st_b, pos_b), strict=True):
-        np.testing.assert_array_equal(a, b)
-
-
-def test_run_result_does_not_depend_on_batch_size_or_position(small_cfg):
+def test_run_result_does_not_depend_on_batch_size_or_position(runs, small_cfg):
     # every leaf of the final state, bit for bit: batch sizes 1, 3 and 13 (not multiples of
     # PAD_MULTIPLE), other positions, and a batch that compacts on the way. Without the
     # padding (and with finished runs' Gram matrices touched) this failed on XLA:CPU.
     cfg = replace(small_cfg, protocol=replace(small_cfg.protocol, max_failures=60))
     ref_idx = list(range(13))[::-1]
-    _, ref = _run(cfg, ref_idx)
+    _, ref = runs.run(cfg, ref_idx)
     pos = {i: p for p, i in enumerate(ref_idx)}
     for idx in ([0], [5], [4, 0, 9]):
-        _, st = _run(cfg, idx)
-        _assert_same_runs(ref, [pos[i] for i in idx], st, list(range(len(idx))))
+        _, st = runs.run(cfg, idx)
+        runs.assert_same(ref, [pos[i] for i in idx], st, list(range(len(idx))))
 
 
-def test_run_result_does_not_depend_on_batch_size_at_library_sizes():
+def test_run_result_does_not_depend_on_batch_size_at_library_sizes(runs):
     # at 128 runs a device XLA:CPU would hand the learner's reductions to YNNPACK, which sums
     # in another order (host.CODEGEN_FLAGS): without the pin, 8 of these 8 rows differed
     # after 64 steps. The paper preset's learner, batch 256 against batch 8, bit for bit.
@@ -53,36 +33,36 @@ def test_run_result_does_not_depend_on_batch_size_at_library_sizes():
     cfg = C.for_algo(C.preset("paper"), "im-q-elm")
     cfg = replace(cfg, protocol=replace(cfg.protocol, chunk_steps=64))
     runner = R.make_runner(cfg)
-    keys = _keys(range(256))
+    keys = runs.keys(range(256))
     out = []
     for n in (8, 256):
         st = runner.init(keys[:n])
         st = runner.chunk(st, jnp.asarray(0, jnp.int32))
-        out.append(_rows(st, list(range(8))))
+        out.append(runs.rows(st, list(range(8))))
     assert float(np.abs(np.asarray(st.agent.q.beta)).sum()) > 0  # something was learned
     for a, b in zip(*out, strict=True):
         np.testing.assert_array_equal(a, b)
 
 
-def test_unpadded_runner_changes_nothing_else(small_cfg):
+def test_unpadded_runner_changes_nothing_else(runs, small_cfg):
     runner = R.make_runner(small_cfg, pad_multiple=1)
-    st = R.run_batch(runner, _keys([2, 0, 1]))
+    st = R.run_batch(runner, runs.keys([2, 0, 1]))
     assert sorted(runner.compiled) == [3] and st.done.shape == (3,)
     with np.testing.assert_raises(ValueError):
         R.make_runner(small_cfg, pad_multiple=0)
 
 
-def test_finished_runs_are_masked(small_cfg):
+def test_finished_runs_are_masked(runs, small_cfg):
     runner = R.make_runner(small_cfg)
-    st = R.run_batch(runner, _keys([0, 1]))
+    st = R.run_batch(runner, runs.keys([0, 1]))
     assert bool(jnp.all(st.done))
     again = runner.chunk(jax.tree.map(jnp.copy, st), jnp.asarray(999, jnp.int32))
     for a, b in zip(jax.tree.leaves(st), jax.tree.leaves(again), strict=True):
         np.testing.assert_array_equal(a, b)
 
 
-def test_protocol_bookkeeping(small_cfg):
-    s, st = _run(small_cfg, [0, 1, 2])
+def test_protocol_bookkeeping(runs, small_cfg):
+    s, st = runs.run(small_cfg, [0, 1, 2])
     p = small_cfg.protocol
     for i in range(3):
         tl = s["trial_lengths"][i]
@@ -95,9 +75,9 @@ def test_protocol_bookkeeping(small_cfg):
             assert s["failures"][i] == p.max_failures + 1
 
 
-def test_nan_state_is_a_counted_failure_not_propagated(small_cfg):
+def test_nan_state_is_a_counted_failure_not_propagated(runs, small_cfg):
     cfg = replace(small_cfg, env_overrides=(("dt", 1e6),))  # the integrator blows up
-    s, st = _run(cfg, [0, 1])
+    s, st = runs.run(cfg, [0, 1])
     assert (s["nonfinite_failures"] > 0).all()
     for leaf in jax.tree.leaves((st.obs, st.env_state, st.agent.q.beta)):
         assert bool(jnp.all(jnp.isfinite(leaf)))
@@ -110,9 +90,9 @@ def _paper_small(test_trials, test_robots=()):
                                          test_trials=test_trials, test_robots=test_robots))
 
 
-def test_success_test_off_leaves_the_run_state_as_it_was():
+def test_success_test_off_leaves_the_run_state_as_it_was(runs):
     runner = R.make_runner(_paper_small(0))
-    assert runner.init(_keys([0])).test is None  # no leaves: checkpoints unchanged
+    assert runner.init(runs.keys([0])).test is None  # no leaves: checkpoints unchanged
 
 
 @pytest.mark.parametrize("test_robots,program",
@@ -120,14 +100,14 @@ def test_success_test_off_leaves_the_run_state_as_it_was():
                           ((1.0, 1.0, 0.7, 1.0, 1.0, 0.7, 1.0, 1.3), "learning"),
                           ((1.0, 1.0, 0.7, 1.0, 1.0, 0.7, 1.0, 1.3), "frozen")],
                          ids=["training-robot", "listed", "listed-frozen-program"])
-def test_success_test_trains_as_without_it_until_the_first_pass_then_tests_frozen(
+def test_success_test_trains_as_without_it_until_the_first_pass_then_tests_frozen(runs,
         test_robots, program):
     idx = list(range(12))
-    plain, _ = _run(_paper_small(0), idx)
+    plain, _ = runs.run(_paper_small(0), idx)
     # listed: test trial j on robot j mod 2 of the list (R -30 %; L -30 % and friction +30 %)
     cfg = _paper_small(2, test_robots=test_robots)
     cfg = replace(cfg, protocol=replace(cfg.protocol, test_program=program))
-    tested, st = _run(cfg, idx)
+    tested, st = runs.run(cfg, idx)
     p = cfg.protocol
     assert plain["success"].any() and tested["success"].any()
     from envs import twip
@@ -160,7 +140,7 @@ def test_success_test_trains_as_without_it_until_the_first_pass_then_tests_froze
         # the frozen controller the run ends with balances the test trials it passed
         agent = jax.tree.map(lambda x, i=i: x[i], st.agent)
         started = int(st.test.started[i])
-        key = _keys([idx[i]])[0]
+        key = runs.keys([idx[i]])[0]
         for j in range(started - p.test_trials, started):
             _, s0 = twip.reset(jax.random.fold_in(jax.random.fold_in(key, 6), j), params)
             robot = params
@@ -174,12 +154,12 @@ def test_success_test_trains_as_without_it_until_the_first_pass_then_tests_froze
     assert max(falls_in_test) > 0  # some frozen controller failed a test and trained on
 
 
-def test_success_test_result_does_not_depend_on_batch_position():
+def test_success_test_result_does_not_depend_on_batch_position(runs):
     cfg = _paper_small(1)
     ref_idx = [5, 3, 0, 1]
-    _, ref = _run(cfg, ref_idx)
-    _, st = _run(cfg, [0, 5])
-    _assert_same_runs(ref, [2, 0], st, [0, 1])
+    _, ref = runs.run(cfg, ref_idx)
+    _, st = runs.run(cfg, [0, 5])
+    runs.assert_same(ref, [2, 0], st, [0, 1])
 
 
 @pytest.fixture
@@ -202,7 +182,7 @@ def block_solving(monkeypatch):
     return "test-block-solve"
 
 
-def test_success_test_freezes_a_block_solving_learner(block_solving):
+def test_success_test_freezes_a_block_solving_learner(runs, block_solving):
     """A learner that solves at the end of every block: during a test trial that solve
     may not change the controller (the protocol passes the solve its runs in a test as
     inactive)."""
@@ -212,7 +192,7 @@ def test_success_test_freezes_a_block_solving_learner(block_solving):
                                         chunk_steps=64, trace_steps=64, max_steps=40_000,
                                         test_trials=2))
     runner = R.make_runner(cfg)
-    st = runner.init(_keys(list(range(8))))
+    st = runner.init(runs.keys(list(range(8))))
     frozen_seen = 0
     for i in range(cfg.protocol.max_steps // 64):
         before = st
@@ -233,7 +213,7 @@ def test_success_test_freezes_a_block_solving_learner(block_solving):
 
 @pytest.mark.parametrize("im,plain", [("im-q-elm", "q-elm"), pytest.param(
     "im-elm-ac-grad", "elm-ac-grad", marks=pytest.mark.slow)])
-def test_plain_ablation_in_its_im_twins_program_gives_the_same_runs(im, plain):
+def test_plain_ablation_in_its_im_twins_program_gives_the_same_runs(runs, im, plain):
     """protocol.shared_program: the plain form run as the IM form's program with xi traced
     at 0 (and the IM form with its own xi traced) gives every run's result, traces and
     weights bit for bit, so the sweep compiles one program for the pair."""
@@ -244,13 +224,13 @@ def test_plain_ablation_in_its_im_twins_program_gives_the_same_runs(im, plain):
         prog, hyper = P.shared_program(cfg)
         assert prog.agent.intrinsic and hyper["xi"] == (cfg.agent.xi if algo == im else 0.0)
         assert P.program_key(prog) == P.program_key(P.shared_program(C.for_algo(base, im))[0])
-        _, own = _run(cfg, idx)
+        _, own = runs.run(cfg, idx)
         runner = R.make_runner(prog)
-        keys = _keys(idx)
+        keys = runs.keys(idx)
         st = R.run_batch(runner, keys, state=runner.init(
             keys, {k: np.full(len(idx), v, np.float32) for k, v in hyper.items()}))
         assert np.asarray(own.success).any() and np.asarray(own.failures).any()
-        _assert_same_runs(own._replace(hyper={}), idx, st._replace(hyper={}), idx)
+        runs.assert_same(own._replace(hyper={}), idx, st._replace(hyper={}), idx)
 
 
 def test_algorithms_without_the_declaration_share_no_program():
@@ -258,7 +238,7 @@ def test_algorithms_without_the_declaration_share_no_program():
 
 
 @pytest.mark.parametrize("history, redrawn", [((15000, 15000), True), ((194, 15000), False)])
-def test_a_failed_test_asks_the_stall_rule(history, redrawn):
+def test_a_failed_test_asks_the_stall_rule(runs, history, redrawn):
     """A test trial that falls is a fall of the run; the draw is re-drawn when the stall
     rule holds on its training trials, so that a draw whose frozen controller fails its
     tests again and again (it balances only with its exploration noise) is not trained on
@@ -270,7 +250,7 @@ def test_a_failed_test_asks_the_stall_rule(history, redrawn):
     cfg = _paper_small(1)
     cfg = replace(cfg, protocol=replace(cfg.protocol, success_steps=15000))
     lib = algorithms.get(cfg.algo).learner
-    rs = P.init_run(_keys([0])[0], cfg)
+    rs = P.init_run(runs.keys([0])[0], cfg)
     y = twip.to_vector(rs.env_state).at[0].set(0.5)  # past the 12 degree threshold
     rs = rs._replace(env_state=twip.from_vector(y, 0), trial_t=jnp.asarray(37, jnp.int32),
                      test=rs.test._replace(on=jnp.asarray(True),

@@ -13,31 +13,11 @@ from imqelm_jax import protocol as P
 from imqelm_jax import runner as R
 
 
-def _keys(idx):
-    base = jax.random.PRNGKey(7)
-    return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.asarray(idx))
-
-
-def _run(cfg, idx):
-    runner = R.make_runner(cfg)
-    st = R.run_batch(runner, _keys(idx))
-    return P.summarize_runs(st, cfg, 0.01), st
-
-
-def _rows(st, pos):
-    return [np.asarray(x)[pos] for x in jax.tree.leaves(st)]
-
-
-def _assert_same_runs(st_a, pos_a, st_b, pos_b):
-    for a, b in zip(_rows(st_a, pos_a), _rows(st_b, pos_b), strict=True):
-        np.testing.assert_array_equal(a, b)
-
-
-def test_compaction_of_finished_runs_changes_no_result(small_cfg):
+def test_compaction_of_finished_runs_changes_no_result(runs, small_cfg):
     # runs that end at different times, so that the working batch shrinks
     small_cfg = replace(small_cfg, protocol=replace(small_cfg.protocol, max_failures=60))
     runner = R.make_runner(small_cfg)
-    keys = _keys(list(range(30)))  # padded to 32, which compacts to 8
+    keys = runs.keys(list(range(30)))  # padded to 32, which compacts to 8
     plain = P.summarize_runs(R.run_batch(runner, keys, compact=False), small_cfg, 0.01)
     seen = []
     packed = R.run_batch(runner, keys, compact=True, min_batch=8,
@@ -51,7 +31,7 @@ def test_compaction_of_finished_runs_changes_no_result(small_cfg):
         np.testing.assert_array_equal(plain[k], packed[k])
 
 
-def test_compacted_batch_resumes_from_a_chunk_to_the_same_runs(small_cfg):
+def test_compacted_batch_resumes_from_a_chunk_to_the_same_runs(runs, small_cfg):
     """After a compaction the whole batch ``on_chunk`` sees is merged in place from the
     working batch: a copy of it taken in the tail is a checkpoint that run_batch resumes
     to the uninterrupted result, and the finished runs in every chunk's state are the
@@ -60,7 +40,7 @@ def test_compacted_batch_resumes_from_a_chunk_to_the_same_runs(small_cfg):
     small_cfg = replace(small_cfg, protocol=replace(small_cfg.protocol, max_failures=60,
                                                     success_steps=1000))
     runner = R.make_runner(small_cfg)
-    keys = _keys(list(range(30)))
+    keys = runs.keys(list(range(30)))
     kept, finished = {}, []
 
     def on_chunk(st, i):
@@ -80,22 +60,22 @@ def test_compacted_batch_resumes_from_a_chunk_to_the_same_runs(small_cfg):
         np.testing.assert_array_equal(lengths[done], np.asarray(whole.trial_lengths)[done])
 
 
-def test_compaction_sizes_are_the_quarters_down_to_min_batch(small_cfg):
+def test_compaction_sizes_are_the_quarters_down_to_min_batch(runs, small_cfg):
     runner = R.make_runner(small_cfg)
     assert R.compaction_sizes(runner, 256) == [64, 16]
     assert R.compaction_sizes(runner, 1024) == [256, 64, 16]
     assert R.compaction_sizes(runner, 63) == [16]  # padded to 64 = 4 x min_batch
     assert R.compaction_sizes(runner, 56) == []
     assert R.compaction_sizes(runner, 30, 8) == [8]
-    st = runner.init(_keys(list(range(8))))
+    st = runner.init(runs.keys(list(range(8))))
     R.precompile_compactions(runner, R._pad(st, 64))
     assert sorted(runner.pending) == [16]
     assert runner.compile_for(R._pad(st, 16)) is not None and sorted(runner.compiled) == [16]
 
 
-def test_precompiled_size_is_the_one_compile_for_returns(small_cfg):
+def test_precompiled_size_is_the_one_compile_for_returns(runs, small_cfg):
     runner = R.make_runner(small_cfg)
-    st = runner.init(_keys(list(range(8))))
+    st = runner.init(runs.keys(list(range(8))))
     runner.precompile(st, 16)
     assert 16 in runner.pending and 16 not in runner.compiled
     big = R._pad(st, 16)
@@ -125,7 +105,7 @@ def _counting(monkeypatch):
 
 @pytest.mark.parametrize("algo", ["im-q-elm", pytest.param("im-elm-ac-grad",
                                                            marks=pytest.mark.slow)])
-def test_frozen_test_program_runs_do_not_depend_on_the_schedule(algo, monkeypatch):
+def test_frozen_test_program_runs_do_not_depend_on_the_schedule(runs, algo, monkeypatch):
     """With the test trials in their own program, runs pass between the two programs and
     wait out parts of chunks; which program runs when depends on the batch, on compaction
     and on when a compile finishes, but no run's result does: every leaf of the final
@@ -135,23 +115,23 @@ def test_frozen_test_program_runs_do_not_depend_on_the_schedule(algo, monkeypatc
     idx = list(range(16))
     runner = R.make_runner(cfg)
     assert runner.frozen is not None
-    R.precompile_compactions(runner, runner.init(_keys(idx)), min_batch=4)
+    R.precompile_compactions(runner, runner.init(runs.keys(idx)), min_batch=4)
     for r in (runner, runner.frozen):
         for fut in list(r.pending.values()):
             fut.result()
     calls = _counting(monkeypatch)
-    ready = R.run_batch(runner, _keys(idx), min_batch=4)
+    ready = R.run_batch(runner, runs.keys(idx), min_batch=4)
     assert any(frozen for frozen, _ in calls) and (False, 8) in calls, calls
     assert int(ready.test.falls.sum()) > 0 and bool(ready.success.any())
-    runs = [R.run_batch(R.make_runner(cfg), _keys(idx), min_batch=4)]
+    others = [R.run_batch(R.make_runner(cfg), runs.keys(idx), min_batch=4)]
     if algo == "im-q-elm":
-        runs.append(R.run_batch(R.make_runner(cfg), _keys(idx), compact=False))
-    for st in runs:
+        others.append(R.run_batch(R.make_runner(cfg), runs.keys(idx), compact=False))
+    for st in others:
         for a, b in zip(jax.tree.leaves(ready), jax.tree.leaves(st), strict=True):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     if algo == "im-q-elm":
-        alone = R.run_batch(R.make_runner(cfg), _keys([3, 11, 12]))
-        _assert_same_runs(ready, [3, 11, 12], alone, [0, 1, 2])
+        alone = R.run_batch(R.make_runner(cfg), runs.keys([3, 11, 12]))
+        runs.assert_same(ready, [3, 11, 12], alone, [0, 1, 2])
 
 
 def _committing_cfg():
@@ -161,7 +141,7 @@ def _committing_cfg():
 
 
 @pytest.mark.parametrize("tilt", [0.0, 0.5], ids=["balancing", "falling"])
-def test_a_committed_training_step_is_the_same_in_the_frozen_program(tilt):
+def test_a_committed_training_step_is_the_same_in_the_frozen_program(runs, tilt):
     """Past ``commit_after`` a training step neither explores nor learns: the frozen
     program's step (greedy force, the agent's skip_step) gives the learning program's
     state bit for bit, each compiled on its own, a fall (end of trial, re-draw mask)
@@ -172,7 +152,7 @@ def test_a_committed_training_step_is_the_same_in_the_frozen_program(tilt):
     cfg = _committing_cfg()
     lib = algorithms.get(cfg.algo).learner
     _, params = P.env_params(cfg)
-    rs = P.init_run(_keys([5])[0], cfg)
+    rs = P.init_run(runs.keys([5])[0], cfg)
     y = twip.to_vector(rs.env_state).at[0].set(0.02 + tilt)
     t = jnp.asarray(200, jnp.int32)
     env_state = twip.from_vector(y, 0)
@@ -200,7 +180,7 @@ def test_a_committed_training_step_is_the_same_in_the_frozen_program(tilt):
 
 
 @pytest.mark.slow  # the step itself: test_a_committed_training_step_is_the_same_...
-def test_committed_training_steps_run_in_the_frozen_program_to_the_same_runs():
+def test_committed_training_steps_run_in_the_frozen_program_to_the_same_runs(runs):
     """With ``commit_after``, the rest of a long training trial moves to the frozen
     program too: some run is there outside a test trial after a chunk, and every leaf of
     the final state is the one the single learning program gives, with or without
@@ -209,24 +189,24 @@ def test_committed_training_steps_run_in_the_frozen_program_to_the_same_runs():
     idx = list(range(16))
     runner = R.make_runner(cfg)
     seen = []
-    split = R.run_batch(runner, _keys(idx), min_batch=4, on_chunk=lambda st, i: seen.append(
+    split = R.run_batch(runner, runs.keys(idx), min_batch=4, on_chunk=lambda st, i: seen.append(
         bool(np.any(np.asarray(runner.frozen_now(st)) & ~np.asarray(st.test.on)
                     & ~np.asarray(st.done)))))
     assert any(seen)
-    whole = R.run_batch(R.make_runner(cfg), _keys(idx), compact=False)
+    whole = R.run_batch(R.make_runner(cfg), runs.keys(idx), compact=False)
     one = R.run_batch(R.make_runner(replace(cfg, protocol=replace(
-        cfg.protocol, test_program="learning"))), _keys(idx), min_batch=4)
+        cfg.protocol, test_program="learning"))), runs.keys(idx), min_batch=4)
     assert bool(one.success.any()) and int(one.test.falls.sum()) > 0
     for st in (whole, one):
         for a, b in zip(jax.tree.leaves(split), jax.tree.leaves(st), strict=True):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
-def test_frozen_test_program_resumes_from_a_chunk_to_the_same_runs():
+def test_frozen_test_program_resumes_from_a_chunk_to_the_same_runs(runs):
     """A checkpoint is the whole batch after a chunk, runs of both programs in it, some
     waiting: run_batch from it ends where the uninterrupted run ends."""
     cfg = _frozen_program_cfg()
-    keys = _keys(list(range(16)))
+    keys = runs.keys(list(range(16)))
     runner = R.make_runner(cfg)
     kept = {}
 
@@ -245,7 +225,7 @@ def test_frozen_test_program_resumes_from_a_chunk_to_the_same_runs():
 
 @pytest.mark.parametrize("case", ["pays", pytest.param("does-not-pay", marks=pytest.mark.slow),
                                   pytest.param("already-compiled", marks=pytest.mark.slow)])
-def test_auto_compaction_compiles_smaller_sizes_only_where_they_pay(case, small_cfg,
+def test_auto_compaction_compiles_smaller_sizes_only_where_they_pay(runs, case, small_cfg,
                                                                     monkeypatch):
     """``run_batch(compact="auto")`` (the sweep's): after the first chunk it weighs the
     chunk's time against the recorded compile (``compaction_pays``, here forced); where it
@@ -256,12 +236,12 @@ def test_auto_compaction_compiles_smaller_sizes_only_where_they_pay(case, small_
     monkeypatch.setattr(R, "compaction_pays", lambda chunk_s, compile_s: case == "pays")
     runner = R.make_runner(cfg)
     if case == "already-compiled":
-        runner.compile_for(runner.init(_keys(idx[:8])))
+        runner.compile_for(runner.init(runs.keys(idx[:8])))
     calls = _counting(monkeypatch)
-    auto = R.run_batch(runner, _keys(idx), compact="auto", min_batch=2)
+    auto = R.run_batch(runner, runs.keys(idx), compact="auto", min_batch=2)
     assert runner.compile_s[16] > 0  # the full size's compile, recorded
     assert (min(b for _, b in calls) == 8) == (case != "does-not-pay"), calls
-    whole = R.run_batch(R.make_runner(cfg), _keys(idx), compact=False)
+    whole = R.run_batch(R.make_runner(cfg), runs.keys(idx), compact=False)
     for a, b in zip(jax.tree.leaves(auto), jax.tree.leaves(whole), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
