@@ -52,6 +52,7 @@ from benchmarks.robustness_report import (  # noqa: F401 (chatter_table: the rep
     format_table,
     fractions,
     make_figure,
+    targets,
 )
 from imqelm_jax import outputs
 from imqelm_jax.experiment import PPO, run_algo, write_json
@@ -95,6 +96,14 @@ def parse_args(argv):
     ap.add_argument("--push-levels", default="0.005,0.01,0.02,0.05,0.1,0.2,0.3",
                     help="push sizes: horizontal impulse at the body's CoM, N s "
                          "(each in (0, 100])")
+    ap.add_argument("--motor-levels", default=None,
+                    help="relative changes of the motor constants K_t, K_b, each applied as "
+                         "-x and +x (each in (0, 0.9]; 'none': no such condition; default "
+                         "0.2 on a robot with a motor model, nxtway, none on twip)")
+    ap.add_argument("--battery-volts", default=None,
+                    help="battery voltages to test, V (each in (0, 20]; 'none': no such "
+                         "condition; default 7.2,8.4 on a robot with a motor model, nxtway, "
+                         "none on twip)")
     ap.add_argument("--push-interval", default="500",
                     help="one push at a random step of every window of this many steps "
                          "(1 to 1000000; 500 = one push per 5 s)")
@@ -128,6 +137,15 @@ def _floats(name, text, lo, hi, lo_open=True):
     return tuple(_float(f"{name}", t, lo, hi, lo_open) for t in items)
 
 
+def _optional_floats(name, text, lo, hi):
+    """None (the env's default), () for 'none', else the listed numbers."""
+    if text is None:
+        return None
+    if str(text).strip().lower() == "none":
+        return ()
+    return _floats(name, text, lo, hi)
+
+
 def check_args(args) -> dict:
     """The evaluation options, validated (UsageError names the option and its range)."""
     return {
@@ -138,6 +156,8 @@ def check_args(args) -> dict:
         "noise_levels": _floats("--noise-levels", args.noise_levels, 0.0, 1.0),
         "noise_rate_ratio": _float("--noise-rate-ratio", args.noise_rate_ratio, 0.0, 1000.0),
         "push_levels": _floats("--push-levels", args.push_levels, 0.0, 100.0),
+        "motor_levels": _optional_floats("--motor-levels", args.motor_levels, 0.0, 0.9),
+        "battery_volts": _optional_floats("--battery-volts", args.battery_volts, 0.0, 20.0),
         "push_interval": _int("--push-interval", args.push_interval, 1, 1_000_000),
         "eval_seed": _int("--eval-seed", args.eval_seed, 0, 2**31 - 1),
         "batch": _int("--batch", args.batch, 1, 4096),
@@ -393,8 +413,12 @@ def main(argv=None) -> int:
     first = next(iter(trained.values()))
     steps = opts["steps"] or first.cfg.protocol.success_steps
     spec = rb.Spec(steps=steps, push_interval=opts["push_interval"])
+    motor_model = bool(float(protocol_params(first.cfg).back_emf))
+    defaults = {"motor_levels": rb.MOTOR_LEVELS if motor_model else (),
+                "battery_volts": rb.BATTERY_VOLTS if motor_model else ()}
+    extra = {k: defaults[k] if opts[k] is None else opts[k] for k in defaults}
     cases = rb.cases(opts["param_levels"], opts["noise_levels"], opts["noise_rate_ratio"],
-                     opts["push_levels"])
+                     opts["push_levels"], **extra)
     doc = {
         "env": first.cfg.env,
         "source": str(source) if source else f"trained here ({out})",
@@ -449,6 +473,8 @@ def main(argv=None) -> int:
             "per_controller_nonfinite": np.asarray(res.nonfinite).sum(-1).tolist(),
         }
     doc["fractions"] = fractions(doc)
+    if motor_model:  # the robot as built: a controller to deploy, judged by its targets
+        doc["targets"] = targets(doc, LQR)
     doc["wall_s"] = time.perf_counter() - t0
     out.mkdir(parents=True, exist_ok=True)
     table = format_table(doc)

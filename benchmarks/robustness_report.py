@@ -70,8 +70,75 @@ def format_table(doc: dict) -> str:
         rows.append(cells)
     widths = [max(len(col), *(len(r[i]) for r in rows)) for i, col in enumerate(cols)]
     line = lambda cells: "  ".join(x.ljust(w) for x, w in zip(cells, widths, strict=True))  # noqa: E731
+    tail = ["", chatter_table(doc)]
+    if doc.get("targets"):
+        tail += ["", targets_table(doc)]
     return "\n".join([head, line(cols), line(["-" * w for w in widths])]
-                      + [line(r) for r in rows] + ["", chatter_table(doc)])
+                      + [line(r) for r in rows] + tail)
+
+
+#: the deployment targets of a controller for the robot as built (env ``nxtway``): the
+#: fraction of trials that balance, per condition group, up to a perturbation size, and
+#: the nominal chatter against the reference LQR's on the same trials
+TARGETS = {
+    "nominal": (0.0, 0.99),
+    "m": (0.3, 0.95), "L": (0.3, 0.95), "R": (0.3, 0.95), "friction": (0.3, 0.95),
+    "motor": (0.2, 0.95), "battery": (math.inf, 0.95),
+    "noise": (0.01, 0.95), "push": (0.02, 0.95),
+}
+#: the most a learner's nominal median chatter may be, as a multiple of the LQR's
+CHATTER_RATIO = 2.0
+
+
+def targets(doc: dict, reference: str = "lqr") -> list[dict]:
+    """Every learner's deployment targets (:data:`TARGETS`, :data:`CHATTER_RATIO`) against
+    this document: one row per learner, condition and chatter measure, with ``target``,
+    ``measured`` and ``met``. A condition beyond a group's size, or of a group without a
+    target, is not a target; the chatter rows need the reference's row."""
+    conds = _condition_list(doc)
+    ref = doc["algorithms"].get(reference)
+    out = []
+    for a, r in doc["algorithms"].items():
+        if r.get("reference"):
+            continue
+        for k, c in enumerate(conds):
+            size_max, need = TARGETS.get(c["group"], (-1.0, None))
+            if need is None or abs(c["size"]) > size_max + 1e-9 or not r["rows"]:
+                continue
+            got = r["rows"][k]["fraction"]
+            out.append({"algorithm": a, "what": c["label"], "target": f">= {100 * need:g} %",
+                        "measured": f"{100 * got:.1f} %",
+                        "met": bool(math.isfinite(got) and got >= need)})
+        nominal = next((k for k, c in enumerate(conds) if c["group"] == "nominal"), None)
+        if ref is None or nominal is None or not r["rows"]:
+            continue
+        for m in ("rms_theta_dot", "rms_force_change"):
+            mine = r["rows"][nominal].get(f"{m}_median", math.nan)
+            theirs = ref["rows"][nominal].get(f"{m}_median", math.nan)
+            ratio = mine / theirs if theirs else math.nan
+            out.append({"algorithm": a, "what": f"{m} nominal / {reference}'s",
+                        "target": f"<= {CHATTER_RATIO:g}", "measured": f"{ratio:.2f}",
+                        "met": bool(math.isfinite(ratio) and ratio <= CHATTER_RATIO)})
+    return out
+
+
+def targets_table(doc: dict) -> str:
+    """:func:`targets` as text: the rows, then per learner how many are met."""
+    rows = targets(doc)
+    if not rows:
+        return ""
+    cols = ["algorithm", "target of", "target", "measured", "met"]
+    cells = [[t["algorithm"], t["what"], t["target"], t["measured"],
+              "yes" if t["met"] else "NO"] for t in rows]
+    widths = [max(len(col), *(len(r[i]) for r in cells)) for i, col in enumerate(cols)]
+    line = lambda c: "  ".join(x.ljust(w) for x, w in zip(c, widths, strict=True))  # noqa: E731
+    tally = []
+    for a in dict.fromkeys(t["algorithm"] for t in rows):
+        mine = [t for t in rows if t["algorithm"] == a]
+        tally.append(f"{a}: {sum(t['met'] for t in mine)} of {len(mine)} targets met")
+    return "\n".join(["Deployment targets (the robot as built)", line(cols),
+                      line(["-" * w for w in widths])] + [line(r) for r in cells]
+                     + ["; ".join(tally)])
 
 
 def chatter_table(doc: dict) -> str:
@@ -118,20 +185,29 @@ def make_figure(doc: dict, out: Path) -> list[str]:
 
     from imqelm_jax.figures import _color, _save
 
-    panels = [("m", "body mass m: change [%]"), ("L", "axle to CoM L: change [%]"),
-              ("R", "wheel radius R: change [%]"), ("friction", "friction f_m, f_w: change [%]"),
-              ("noise", "sensor noise: std of theta [rad]"),
-              ("push", "push: impulse at the CoM [N s]")]
     conds = _condition_list(doc)
+    groups = {c["group"] for c in conds}
+    panels = [(g, label) for g, label in (
+        ("m", "body mass m: change [%]"), ("L", "axle to CoM L: change [%]"),
+        ("R", "wheel radius R: change [%]"), ("friction", "friction f_m, f_w: change [%]"),
+        ("motor", "motor constants K_t, K_b: change [%]"), ("battery", "battery [V]"),
+        ("noise", "sensor noise: std of theta [rad]"),
+        ("push", "push: impulse at the CoM [N s]")) if g in groups or g in ("m", "L", "R",
+                                                                           "friction")]
     nominal = [k for k, c in enumerate(conds) if c["group"] == "nominal"]
     written: list[str] = []
     fig_dir = out / "figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
     with plt.rc_context({"svg.fonttype": "none"}):
-        fig, axes = plt.subplots(2, 3, figsize=(11, 6.5), sharey=True)
-        for ax, (group, xlabel) in zip(axes.ravel(), panels, strict=True):
-            ks = nominal + [k for k, c in enumerate(conds) if c["group"] == group]
-            scale = 100.0 if group in ("m", "L", "R", "friction") else 1.0
+        ncol = -(-len(panels) // 2)
+        fig, axes = plt.subplots(2, ncol, figsize=(3.7 * ncol, 6.5), sharey=True)
+        for ax in axes.ravel()[len(panels):]:
+            ax.set_visible(False)
+        for ax, (group, xlabel) in zip(axes.ravel(), panels, strict=False):
+            ks = [k for k, c in enumerate(conds) if c["group"] == group]
+            if group != "battery":  # the nominal battery is not a level of that axis
+                ks = nominal + ks
+            scale = 100.0 if group in ("m", "L", "R", "friction", "motor") else 1.0
             xs = np.array([conds[k]["size"] * scale for k in ks])
             order = np.argsort(xs, kind="stable")
             for j, (a, r) in enumerate(doc["algorithms"].items()):

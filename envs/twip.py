@@ -106,6 +106,10 @@ class TWIPParams:
     theta_offset: float = 0.0  # constant error of the tilt estimate, rad
     encoder_res: float = 0.0  # wheel encoder resolution, rad (0: not quantised)
     speed_res: float = 0.0  # wheel-rate reading's resolution, rad/s (0: not quantised)
+    # the motors as the driver sees them (robustness conditions; :func:`applied_force`)
+    force_gain: float = 1.0  # force the motors give per newton the driver commands
+    supply: float = 1.0  # the battery's voltage over the one max_force is stated at
+    back_emf: float = 0.0  # the part of f_m that is the motors' back-EMF, N m s/rad
 
 
 @struct.dataclass
@@ -196,7 +200,26 @@ def realistic_params(v_max=_V_MAX, R_m=_R_M, K_t=_K_T, K_b=_K_B, **overrides) ->
         init_theta=0.15,
         init_theta_dot=0.2,
     )
-    return base.replace(**overrides)
+    return base.replace(back_emf=back_emf_damping(R_m, K_t, K_b, p.n)).replace(**overrides)
+
+
+#: the battery voltage ``realistic_params`` states ``max_force`` at, V
+V_NOMINAL = _V_MAX
+
+
+def motor_params(params: TWIPParams, motor=1.0, battery=1.0) -> TWIPParams:
+    """``params`` with the motors' constants ``K_t, K_b`` multiplied by ``motor`` and the
+    battery's voltage by ``battery``, while the motor driver converts force to voltage with
+    the nominal constants and to PWM duty with the battery voltage it reads (the
+    exported unit does; docs/export.md): a commanded force F gives ``motor F``, the
+    back-EMF damping becomes ``motor^2`` times its nominal value, and the duty saturates at
+    ``battery`` times the nominal force limit. For a torque-driven robot (``back_emf`` 0)
+    ``motor`` is an error of the motors' torque constant alone. The factors may be traced
+    arrays (vmap over robots)."""
+    p = params
+    return p.replace(force_gain=p.force_gain * motor, supply=p.supply * battery,
+                     f_m=p.f_m + (motor * motor - 1.0) * p.back_emf,
+                     back_emf=p.back_emf * motor * motor)
 
 
 # --- state <-> vector ----------------------------------------------------------------------------
@@ -407,15 +430,23 @@ def step(key: jax.Array, state: TWIPState, action, params: TWIPParams):
     physical state is returned (``t`` still advances), with ``done = True`` and
     ``info['nonfinite'] = True``.
     """
-    force = jnp.clip(jnp.asarray(action, _F32), -params.max_force, params.max_force)
-    return _advance(key, state, force_to_torques(force, params), params)
+    return _advance(key, state, force_to_torques(applied_force(action, params), params),
+                    params)
+
+
+def applied_force(action, params: TWIPParams) -> jax.Array:
+    """The driving force (N) that the commanded force ``action`` gives: clipped to the
+    battery's limit ``+-max_force * supply``, times ``force_gain`` (:func:`motor_params`;
+    at their defaults 1, the clip to ``+-max_force`` alone, to the bit)."""
+    limit = params.max_force * params.supply
+    return jnp.clip(jnp.asarray(action, _F32), -limit, limit) * params.force_gain
 
 
 def step_torques(key: jax.Array, state: TWIPState, torques_lr, params: TWIPParams):
     """Like ``step`` but with the two motor torques ``[M_l, M_r]`` (N m), each clipped to
     ``+-max_force * R / 2`` (the per-wheel torque that ``max_force`` implies)."""
-    limit = params.max_force * params.R / 2
-    torques = jnp.clip(jnp.asarray(torques_lr, _F32), -limit, limit)
+    limit = params.max_force * params.supply * params.R / 2
+    torques = jnp.clip(jnp.asarray(torques_lr, _F32), -limit, limit) * params.force_gain
     return _advance(key, state, torques, params)
 
 

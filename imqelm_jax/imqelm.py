@@ -76,6 +76,8 @@ class IMQELMState(NamedTuple):
     # (2, 2(n + 1)) LSTD(lambda)'s eligibility traces, of the transitions and of their
     # mirrors (critic_lambda > 0 only)
     trace: chex.Array | None = None
+    # the force level applied at the trial's previous step (force_change_cost > 0 only)
+    last_level: chex.Array | None = None
 
 
 class Kept(NamedTuple):
@@ -112,7 +114,24 @@ def init(key: chex.PRNGKey, cfg: IMQELMConfig) -> IMQELMState:
                        lengths=jnp.zeros((cfg.stuck_history,), jnp.int32), key=kr,
                        kept=Kept(q, actor, q_rls, a_rls, jnp.zeros((), bool))
                        if cfg.keep_after else None,
-                       trace=_fresh_trace(cfg))
+                       trace=_fresh_trace(cfg), last_level=_fresh_last(cfg))
+
+
+def _fresh_last(cfg: IMQELMConfig):
+    """The previous level at a trial's start: 0, the motors off (None without
+    ``force_change_cost``)."""
+    return jnp.zeros((), jnp.float32) if cfg.force_change_cost else None
+
+
+def action_cost(level, last_level, cfg: IMQELMConfig):
+    """What the smooth-action terms take off the extrinsic reward: ``force_cost a^2 +
+    force_change_cost (a - a_prev)^2`` (0 with both off)."""
+    cost = jnp.zeros((), jnp.float32)
+    if cfg.force_cost:
+        cost = cost + cfg.force_cost * level * level
+    if cfg.force_change_cost:
+        cost = cost + cfg.force_change_cost * (level - last_level) ** 2
+    return cost
 
 
 def _traced(cfg: IMQELMConfig) -> bool:
@@ -342,9 +361,18 @@ def observe(state: IMQELMState, obs, action, r_ex, next_obs, terminal, active,
     """Steps 4 to 7 for one transition ``(s, a, r, s')``: V(t), H (eq. 1), R (eq. 6), the
     TD error (eq. 4), then one recursive closed-form solve of each ELM; with ``mirror``,
     a second one for the mirrored transition ``(-s, -a, r, -s')``, which the robot's
-    fore-aft symmetry makes as real as the first."""
+    fore-aft symmetry makes as real as the first. With ``force_cost`` or
+    ``force_change_cost`` the extrinsic reward is first less :func:`action_cost`, with
+    ``rate_cost`` less ``rate_cost theta_dot'^2`` at the state reached."""
     f32 = jnp.float32
     level = _levels(cfg)[action]
+    prior = state  # what a step that learns nothing leaves
+    if cfg.force_cost or cfg.force_change_cost:
+        r_ex = r_ex - action_cost(level, state.last_level, cfg)
+        if cfg.force_change_cost:
+            state = state._replace(last_level=level)
+    if cfg.rate_cost:
+        r_ex = r_ex - cfg.rate_cost * next_obs[1] * next_obs[1]
     new, diag = _learn(state, obs, level, r_ex, next_obs, terminal, cfg)
     if cfg.mirror and cfg.learn:
         new, _ = _learn(new, -obs, -level, r_ex, -next_obs, terminal, cfg, side=1)
@@ -360,7 +388,7 @@ def observe(state: IMQELMState, obs, action, r_ex, next_obs, terminal, active,
     learned = finite & cfg.learn
     if cfg.commit_after:
         learned = learned & ~_committed(state, cfg)
-    new = _tick(jax.tree.map(lambda a, b: jnp.where(learned, a, b), new, state), state,
+    new = _tick(jax.tree.map(lambda a, b: jnp.where(learned, a, b), new, prior), prior,
                 active, cfg)
     info = StepInfo(v=v_next.astype(f32), h=h.astype(f32), big_r=big_r.astype(f32),
                     td=td.astype(f32), r_in=motivation.internal_error(u_now, a_star).astype(f32))
@@ -404,7 +432,7 @@ def end_trial(state: IMQELMState, active, cfg: IMQELMConfig) -> IMQELMState:
     lengths = jnp.concatenate([state.lengths[1:], state.trial_t[None]])
     new = state._replace(trial_t=jnp.zeros((), jnp.int32), lengths=lengths,
                          sigma=jnp.maximum(state.sigma * cfg.noise_decay, cfg.min_noise),
-                         trace=_fresh_trace(cfg))
+                         trace=_fresh_trace(cfg), last_level=_fresh_last(cfg))
     return jax.tree.map(lambda a, b: jnp.where(active, a, b), new, state)
 
 

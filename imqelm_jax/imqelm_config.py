@@ -109,6 +109,17 @@ class IMQELMConfig:
     # (0: every F is followed). 0.1, a force level's width, measured on 256
     # seeds: median falls 11 -> 9, frozen nominal 98.4 -> 99.8 % (docs/ablations.md)
     actor_deadband: float = 0.1
+    # smooth action: the extrinsic reward less force_cost a^2 and less force_change_cost
+    # (a - a_prev)^2, a the force level applied (a fraction of the force limit), a_prev the
+    # previous step's (0 at a trial's start): without them nothing in eq. 6's reward tells
+    # a force that balances from one that balances by switching between the limits every
+    # step (docs/ablations.md). 0: the paper's reward
+    force_cost: float = 0.0
+    force_change_cost: float = 0.0
+    # ... and less rate_cost theta_dot'^2 (rad/s, as the robot reads it at the state
+    # reached): a chattering controller keeps theta inside the band with theta_dot
+    # swinging at every step; the cost makes that visible to the evaluation
+    rate_cost: float = 0.0
     # a fall is valued fall_scale times eq. 2's -1/(1 - gamma) (see observe)
     fall_scale: float = 2.0
     bootstrap: str = "mean"  # V(s') under the policy ("mean") or max_a Q(s', a) ("max")
@@ -205,6 +216,9 @@ def validate(cfg: IMQELMConfig, prefix: str = "agent.") -> IMQELMConfig:
     check_choice(p + "bootstrap", cfg.bootstrap, ("mean", "max"))
     check_number(p + "f_scale", cfg.f_scale, 0.0, 1e6, lo_open=True)
     check_number(p + "fall_scale", cfg.fall_scale, 0.0, 1e3)
+    check_number(p + "force_cost", cfg.force_cost, 0.0, 1e3)
+    check_number(p + "force_change_cost", cfg.force_change_cost, 0.0, 1e3)
+    check_number(p + "rate_cost", cfg.rate_cost, 0.0, 1e3)
     check_number(p + "actor_step", cfg.actor_step, 0.0, 1e3)
     check_number(p + "actor_deadband", cfg.actor_deadband, 0.0, 10.0)
     check_bool(p + "learn", cfg.learn)

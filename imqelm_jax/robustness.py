@@ -9,6 +9,9 @@ the robot (``envs.twip``) under one :class:`Condition`:
 * a perturbed robot: body mass ``m``, axle-to-CoM distance ``L``, wheel radius ``R`` and
   the viscous frictions ``f_m, f_w`` as factors of nominal, inertias rescaled consistently
   (``envs.twip.scaled_params``: ``J_theta ~ m L^2``, ``J_phi, J_roll ~ m``, ``J_w ~ R^2``);
+* the motors (the robot as built, ``nxtway``): the motor constants ``K_t, K_b`` as a
+  factor of nominal while the driver converts with the nominal ones, and the battery's
+  voltage (``envs.twip.motor_params``);
 * sensor noise: Gaussian, std ``noise_theta`` (rad) and ``noise_theta_dot`` (rad/s), added
   to the observation the controller sees, never to the physics, drawn afresh every step;
 * pushes: one horizontal impulse of ``push`` N s at the body's centre of mass per window of
@@ -65,6 +68,8 @@ class Condition(NamedTuple):
     noise_theta: Any = 0.0  # std of the noise on the observed theta, rad
     noise_theta_dot: Any = 0.0  # std of the noise on the observed theta_dot, rad/s
     push: Any = 0.0  # size of each push: horizontal impulse at the body's CoM, N s
+    motor: Any = 1.0  # factor on the motor constants K_t, K_b (envs.twip.motor_params)
+    battery: Any = 1.0  # the battery's voltage over the nominal (envs.twip.V_NOMINAL)
 
 
 class Spec(NamedTuple):
@@ -104,6 +109,10 @@ class Case(NamedTuple):
             return "nominal"
         if self.group in PARAM_GROUPS:
             return f"{self.group} {100 * self.size:+.0f} %"
+        if self.group == "motor":
+            return f"motor K_t, K_b {100 * self.size:+.0f} %"
+        if self.group == "battery":
+            return f"battery {self.size:g} V"
         if self.group == "noise":
             c = self.condition
             return (f"noise {float(c.noise_theta):g} rad, {float(c.noise_theta_dot):g} rad/s")
@@ -112,7 +121,7 @@ class Case(NamedTuple):
 
 #: robot-parameter sweeps: group name -> Condition field
 PARAM_GROUPS = {"m": "m", "L": "L", "R": "R", "friction": "friction"}
-GROUPS = ("nominal", *PARAM_GROUPS, "noise", "push")
+GROUPS = ("nominal", *PARAM_GROUPS, "motor", "battery", "noise", "push")
 
 
 #: the default test conditions (at least +-30 % on m, L, R and friction, sensor noise of
@@ -121,20 +130,33 @@ PARAM_LEVELS = (0.1, 0.3)
 NOISE_LEVELS = (0.001, 0.002, 0.005, 0.01, 0.02, 0.05)
 NOISE_RATE_RATIO = 10.0
 PUSH_LEVELS = (0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.3)
+#: the motor and battery conditions of a robot with a motor model (``back_emf`` > 0, the
+#: robot as built): the motor constants +-20 % and the battery at 7.2 V and 8.4 V (six
+#: AA cells, low and fresh); none on the torque-driven robot
+MOTOR_LEVELS = (0.2,)
+BATTERY_VOLTS = (7.2, 8.4)
 
 
 def cases(param_levels: Sequence[float] = PARAM_LEVELS,
           noise_levels: Sequence[float] = NOISE_LEVELS,
           noise_rate_ratio: float = NOISE_RATE_RATIO,
-          push_levels: Sequence[float] = PUSH_LEVELS) -> list[Case]:
+          push_levels: Sequence[float] = PUSH_LEVELS,
+          motor_levels: Sequence[float] = (),
+          battery_volts: Sequence[float] = ()) -> list[Case]:
     """The test conditions, one factor at a time: nominal; each robot parameter at
-    ``1 -+ level`` for every ``param_levels``; sensor noise with ``sigma_theta`` in
-    ``noise_levels`` (rad) and ``sigma_theta_dot = noise_rate_ratio * sigma_theta`` (rad/s);
-    pushes of every size in ``push_levels`` (N s)."""
+    ``1 -+ level`` for every ``param_levels``; the motor constants at ``1 -+ level`` for
+    every ``motor_levels`` and the battery at each of ``battery_volts`` (V); sensor noise
+    with ``sigma_theta`` in ``noise_levels`` (rad) and ``sigma_theta_dot =
+    noise_rate_ratio * sigma_theta`` (rad/s); pushes of every size in ``push_levels``
+    (N s)."""
     out = [Case("nominal", 0.0, Condition())]
     for group, field in PARAM_GROUPS.items():
         for lv in sorted({-float(v) for v in param_levels} | {float(v) for v in param_levels}):
             out.append(Case(group, lv, Condition(**{field: 1.0 + lv})))
+    for lv in sorted({-float(v) for v in motor_levels} | {float(v) for v in motor_levels}):
+        out.append(Case("motor", lv, Condition(motor=1.0 + lv)))
+    for v in battery_volts:
+        out.append(Case("battery", float(v), Condition(battery=float(v) / twip.V_NOMINAL)))
     for s in noise_levels:
         out.append(Case("noise", float(s), Condition(noise_theta=float(s),
                                                      noise_theta_dot=noise_rate_ratio * s)))
@@ -151,7 +173,8 @@ def stack(conditions: Sequence[Condition]) -> Condition:
 
 def robot(params: twip.TWIPParams, cond: Condition) -> twip.TWIPParams:
     """The perturbed robot of ``cond`` (factors 1: ``params`` unchanged in value)."""
-    return twip.scaled_params(params, m=cond.m, L=cond.L, R=cond.R, friction=cond.friction)
+    p = twip.scaled_params(params, m=cond.m, L=cond.L, R=cond.R, friction=cond.friction)
+    return twip.motor_params(p, motor=cond.motor, battery=cond.battery)
 
 
 def policy(algo: str, agent_cfg) -> Callable[[Any, chex.Array], chex.Array]:
@@ -195,9 +218,10 @@ def chatter(sum_thd2, sum_df2, steps, balanced):
     """The chatter of a trial of ``steps`` steps from its sums (``evaluate`` keeps them):
     ``rms_theta_dot = sqrt(sum_k theta_dot_k^2 / steps)`` over the true (not the observed)
     pitch rate at the start of every step, and ``rms_force_change = sqrt(sum_{k>=1} (F_k -
-    F_{k-1})^2 / (steps - 1))`` over the force the motors applied (after the clip to
-    ``+-max_force``), in N. NaN unless ``balanced``: a fallen trial (NaN included) has no
-    chatter. Pure, unbatched."""
+    F_{k-1})^2 / (steps - 1))`` over the force the motors applied
+    (:func:`envs.twip.applied_force`: after the clip to the battery's limit), in N.
+    NaN unless ``balanced``: a fallen trial (NaN included) has no chatter. Pure,
+    unbatched."""
     n = jnp.maximum(jnp.asarray(steps, _F32), 1.0)
     nan = jnp.asarray(jnp.nan, _F32)
     return (jnp.where(balanced, jnp.sqrt(sum_thd2 / n), nan),
@@ -236,7 +260,7 @@ def evaluate(act: Callable, controller, cond: Condition, key: chex.PRNGKey,
         _, s2, _, fell, info = twip.step(_unused_key(), s, force, p)
         bad = info["nonfinite"] | ~jnp.all(jnp.isfinite(obs)) | ~jnp.isfinite(level)
         keep = lambda new, old: jnp.where(active, new, old)  # noqa: E731
-        applied = jnp.clip(force, -p.max_force, p.max_force)  # what twip.step applies
+        applied = twip.applied_force(force, p)  # what twip.step applies
         df = jnp.where(c.t > 0, applied - c.force, 0.0)
         return _Carry(
             state=jax.tree.map(keep, s2, c.state),
@@ -336,7 +360,7 @@ class Trace(NamedTuple):
 
     theta: chex.Array  # (steps,) rad
     theta_dot: chex.Array  # (steps,) rad/s
-    force: chex.Array  # (steps,) the force applied at step k (after the clip), N
+    force: chex.Array  # (steps,) the force applied at step k (twip.applied_force), N
     fell: chex.Array  # bool: fell (|theta| or |x| past its threshold) or went non-finite
     nonfinite: chex.Array  # bool: a NaN / inf state, observation or force level
 
@@ -364,7 +388,7 @@ def rollout(act: Callable, controller, state0: twip.TWIPState, params: twip.TWIP
         bad = info["nonfinite"] | ~jnp.all(jnp.isfinite(obs)) | ~jnp.isfinite(level)
         nan = jnp.asarray(jnp.nan, _F32)
         row = (jnp.where(done, nan, s.theta), jnp.where(done, nan, s.theta_dot),
-               jnp.where(done, nan, jnp.clip(force, -params.max_force, params.max_force)))
+               jnp.where(done, nan, twip.applied_force(force, params)))
         s2 = jax.tree.map(lambda new, old: jnp.where(done, old, new), s2, s)
         return (s2, done | fell | bad, nonfinite | (~done & bad)), row
 

@@ -79,6 +79,8 @@ def test_end_to_end_train_then_evaluate_then_reevaluate_from_the_folder(tmp_path
     (["--noise-levels", ""], "--noise-levels must list at least one number"),
     (["--push-levels", "-1"], "--push-levels must be a number in (0, 100]"),
     (["--push-interval", "0"], "--push-interval must be an integer in [1, 1000000]"),
+    (["--motor-levels", "0.2,2"], "--motor-levels must be a number in (0, 0.9]"),
+    (["--battery-volts", "x"], "--battery-volts must be a number"),
     (["--noise-rate-ratio", "nan"], "--noise-rate-ratio must be a number in [0, 1000]"),
     (["--lqr-trials", "0"], "--lqr-trials must be an integer in [1, 10000]"),
     (["--lqr-trials", "1.5"], "--lqr-trials must be an integer in [1, 10000]"),
@@ -164,3 +166,37 @@ def test_condition_names_are_unique():
     assert len(names) == len(cs)
     assert list(names)[-3:] == ["noise 0.01 rad, 0.1 rad/s", "noise 0.01 rad, 0.1 rad/s (2)",
                                 "push 0.05 N s"]
+
+
+def _target_doc(nominal, r_minus, thd, ref_thd):
+    row = lambda f, t=0.1: {"n_trials": 4, "fraction": f, "ci95_wilson": [0, 1],  # noqa: E731
+                            "n_nonfinite": 0, "rms_theta_dot_median": t,
+                            "rms_force_change_median": 1.0, "n_balanced": 4,
+                            "rms_theta_dot_median_ci95": [t, t],
+                            "rms_force_change_median_ci95": [1.0, 1.0]}
+    conds = {"nominal": {"label": "nominal", "group": "nominal", "size": 0.0},
+             "R -30 %": {"label": "R -30 %", "group": "R", "size": -0.3},
+             "push 0.05 N s": {"label": "push 0.05 N s", "group": "push", "size": 0.05}}
+    return {"env": "nxtway", "spec": {"steps": 100}, "trials": 2, "conditions": conds,
+            "algorithms": {
+                "im-q-elm": {"n_evaluated": 2, "n_runs": 2,
+                             "rows": [row(nominal, thd), row(r_minus), row(0.0)]},
+                "lqr": {"reference": True, "n_evaluated": 1, "n_runs": 1, "n_trials": 4,
+                        "rows": [row(1.0, ref_thd), row(1.0), row(1.0)]}}}
+
+
+def test_targets_name_each_condition_and_the_chatter_against_the_lqr():
+    doc = _target_doc(nominal=0.995, r_minus=0.9, thd=0.3, ref_thd=0.1)
+    rows = {t["what"]: t for t in robustness.targets(doc)}
+    # a push beyond 0.02 N s is no target; the reference has none of its own
+    assert set(rows) == {"nominal", "R -30 %", "rms_theta_dot nominal / lqr's",
+                         "rms_force_change nominal / lqr's"}
+    assert rows["nominal"]["met"] and not rows["R -30 %"]["met"]
+    assert rows["rms_theta_dot nominal / lqr's"]["measured"] == "3.00"
+    assert not rows["rms_theta_dot nominal / lqr's"]["met"]
+    assert rows["rms_force_change nominal / lqr's"]["met"]
+    doc["targets"] = robustness.targets(doc)
+    table = robustness.format_table(doc)
+    assert "Deployment targets" in table and "im-q-elm: 2 of 4 targets met" in table
+    ok = _target_doc(nominal=1.0, r_minus=0.96, thd=0.2, ref_thd=0.1)
+    assert all(t["met"] for t in robustness.targets(ok))

@@ -141,3 +141,26 @@ def test_registry():
     p = env.default_params()
     assert p.sensors == 1 and p.substeps == 2 and p.init_theta == 0.15
     assert "nxtway" in envs.ROBOTS and "twip" in envs.ROBOTS
+
+
+def test_motor_params_scale_the_force_the_damping_and_the_battery_limit():
+    """A motor constant k times nominal, with the driver converting by the nominal one:
+    the commanded force gives k times itself, the back-EMF damping k^2 times its own; the
+    battery's voltage scales the force limit only."""
+    assert math.isclose(REAL.back_emf, K_T * K_B / R_M, rel_tol=1e-6) and P.back_emf == 0.0
+    same = twip.motor_params(REAL)
+    assert all(float(a) == float(b) for a, b in zip(jax.tree.leaves(same),
+                                                    jax.tree.leaves(REAL), strict=True))
+    hot = twip.motor_params(REAL, motor=1.2, battery=0.9)
+    assert math.isclose(hot.f_m - P.f_m, 1.44 * K_T * K_B / R_M, rel_tol=1e-5)
+    f = float(twip.applied_force(1.0, hot))
+    assert math.isclose(f, 1.2, rel_tol=1e-6)  # unsaturated: the gain
+    limit = float(twip.applied_force(1e3, hot))
+    assert math.isclose(limit, 1.2 * 0.9 * REAL.max_force, rel_tol=1e-6)
+    assert float(twip.applied_force(-1e3, REAL)) == float(np.float32(-REAL.max_force))
+    # the step applies it: the same state after a step with force_gain 2 and F as with F 2F
+    s = twip.from_vector(jnp.zeros(6), 0)
+    a = twip.step(None, s, 1.0, IDEAL_REAL.replace(force_gain=2.0))[1]
+    b = twip.step(None, s, 2.0, IDEAL_REAL)[1]
+    np.testing.assert_allclose(np.asarray(twip.to_vector(a)), np.asarray(twip.to_vector(b)),
+                               rtol=1e-6)

@@ -4,6 +4,8 @@ The controller under test is hand-made: bang-bang on the sign of an LQR gain tim
 state (the rule REFERENCES.md reports balancing the robot), so that what is tested is the
 evaluation, not a learner."""
 
+import math
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -332,3 +334,27 @@ def test_policies_that_compute_the_same_function_share_one_compiled_program():
     got = [rb.shared(kind, rb.policy(a, c), state, build) for a, c in cfgs.items()]
     assert got == [1, 1, 1] and len(built) == 1
     assert rb.shared(kind, rb.policy("q-elm", bang), state, build) == 2
+
+
+def test_motor_and_battery_cases_reach_the_motors():
+    """The motor and battery conditions (the robot as built): labelled, at factor 1 the
+    nominal robot, and they change what the LQR's same commands do."""
+    from envs import nxtway
+    from imqelm_jax import lqr
+
+    cs = rb.cases(param_levels=(), noise_levels=(), push_levels=(), motor_levels=(0.2,),
+                  battery_volts=(7.2, 8.4))
+    assert [c.label for c in cs] == ["nominal", "motor K_t, K_b -20 %",
+                                     "motor K_t, K_b +20 %", "battery 7.2 V", "battery 8.4 V"]
+    assert math.isclose(float(cs[3].condition.battery), 0.9, rel_tol=1e-6)
+    real = nxtway.default_params()
+    p = rb.robot(real, cs[2].condition)
+    assert math.isclose(float(p.force_gain), 1.2, rel_tol=1e-6)
+    assert float(p.f_m) > float(real.f_m)
+    gain = jnp.asarray(lqr.level_gain(real))
+    spec = rb.Spec(steps=300, push_interval=300)
+    out = jax.jit(jax.vmap(lambda c: rb.evaluate(lqr.act, gain, c, jax.random.key(2), real,
+                                                 spec)))(rb.stack([c.condition for c in cs]))
+    assert np.all(np.asarray(out.success))
+    thd = np.asarray(out.rms_theta_dot)
+    assert thd[1] != thd[0] and thd[2] != thd[0]
