@@ -162,6 +162,14 @@ def back_emf_damping(R_m=_R_M, K_t=_K_T, K_b=_K_B, n=_GEAR):
     return n * K_t * K_b / R_m
 
 
+def motor_constants() -> dict:
+    """The NXT DC motor's constants behind :func:`realistic_params`: armature resistance
+    ``R_m`` (ohm), torque constant ``K_t`` (N m/A), back-EMF constant ``K_b`` (V s/rad) and
+    the battery's voltage under load ``v_max`` (V). The robot's motor driver
+    (:mod:`envs.nxt_raw`, the exported NXT unit) turns a force into a voltage with them."""
+    return {"R_m": _R_M, "K_t": _K_T, "K_b": _K_B, "v_max": _V_MAX}
+
+
 def realistic_params(v_max=_V_MAX, R_m=_R_M, K_t=_K_T, K_b=_K_B, **overrides) -> TWIPParams:
     """The robot as the NXTway-GS is built (the realistic preset, env ``nxtway``).
 

@@ -17,7 +17,10 @@ Writes into ``--out`` (a new folder; an existing one only with ``--force``):
   robot's parameters (incl. dt) and provenance (algorithm, run index, seed, success);
 * ``controller.npz``: the same network arrays, exactly;
 * ``controller.h``: a C header with the weights as ``static const float`` arrays and
-  ``float imqelm_force(const float obs[4])`` returning newtons.
+  ``float imqelm_force(const float obs[4])`` returning newtons;
+* for a controller trained on ``nxtway``, also the NXT unit ``controller_nxt.h`` and
+  ``controller_nxt.c`` (:mod:`imqelm_jax.export_nxt`): raw gyro, encoder and battery
+  readings in, the motors' PWM duty out.
 
 ``--algo`` defaults to the first algorithm of ``results.json`` (in sweep order) whose runs
 file holds exportable networks and a successful run; the run defaults to the first
@@ -37,7 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
-from imqelm_jax import outputs
+from imqelm_jax import export_nxt, outputs
 from imqelm_jax.export_c import c_header, c_header_actor_critic  # noqa: F401 (this API's)
 from imqelm_jax.numpy_controller import (
     FORMAT,
@@ -355,9 +358,17 @@ def build_actor_critic(results: dict, runs: dict, algo: str, run: int,
 # ------------------------------------------------------------------ writing
 
 
+def writes_nxt_unit(doc: dict) -> bool:
+    """Whether the export of ``doc`` includes the NXT unit (``controller_nxt.h``, ``.c``):
+    a controller trained on the robot as built, env ``nxtway`` (the run's config says)."""
+    cfg = doc.get("provenance", {}).get("config") or {}
+    return cfg.get("env", doc.get("provenance", {}).get("env")) == "nxtway"
+
+
 def write(out_dir, doc: dict, force: bool = False) -> list[Path]:
-    """Writes controller.json, controller.npz and controller.h into ``out_dir``; an existing
-    ``out_dir`` only with ``force``. Each file is written atomically."""
+    """Writes controller.json, controller.npz and controller.h into ``out_dir``, and for a
+    controller of env ``nxtway`` the NXT unit controller_nxt.h, controller_nxt.c; an
+    existing ``out_dir`` only with ``force``. Each file is written atomically."""
     out = Path(out_dir)
     if out.exists() and not force:
         raise ExportError(f"{out}: already exists; pass --force to overwrite, or choose "
@@ -380,6 +391,8 @@ def write(out_dir, doc: dict, force: bool = False) -> list[Path]:
         "controller.json": json.dumps(doc, indent=1),
         "controller.h": c_header(doc),
     }
+    if writes_nxt_unit(doc):
+        files.update(export_nxt.c_unit(doc))
     written = []
     for name, text in files.items():
         outputs.write_text(out / name, text)
@@ -443,9 +456,12 @@ def main(argv=None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 1
     p = doc["provenance"]
+    names = ["controller.json", "controller.npz", "controller.h"]
+    if writes_nxt_unit(doc):
+        names += list(export_nxt.FILES)
     print(f"exported {p['algorithm']} run {p['run_index']} ({doc['kind']}, "
           f"{'succeeded' if p['succeeded'] else 'unsuccessful'}) to {args.out}: "
-          "controller.json, controller.npz, controller.h")
+          + ", ".join(names))
     return 0
 
 
