@@ -15,7 +15,10 @@ the two motor encoders in degrees, the battery in mV, and motors that take a PWM
   the NXTway-GS tracks its gyro's drift: while the robot balances, the mean rate is 0, so
   the low-passed raw count is the offset. The low-pass also bounds the tilt estimate's
   random walk (the integrated gyro noise) at the cost of forgetting a tilt held for many
-  time constants;
+  time constants. Alone it would pull the estimate back to the initial tilt (the sum of
+  ``gyro - offset`` it lets through is the offset's change over ``gyro_lp_rate``), so the
+  initial tilt is taken out at the same rate (``theta_init``): the estimate is then the
+  true tilt minus its low-pass, which forgets toward upright, where the robot balances;
 * **wheel travel** ``x = R (mean encoder angle + theta)`` and **wheel speed**
   ``x_dot = R (encoder rate + theta_dot)``, as :func:`envs.twip.measure` defines them: the
   encoders count the wheels relative to the body. The encoder rate is the count's change
@@ -64,6 +67,7 @@ class NXTState(NamedTuple):
     """The unit's state, what the C struct ``imqelm_nxt_state`` holds."""
 
     theta: jax.Array  # tilt estimate, rad (float32)
+    theta_init: jax.Array  # the initial tilt's share the offset low-pass has not absorbed
     gyro_offset: jax.Array  # gyro offset estimate, counts (float32)
     enc_sum: jax.Array  # left + right encoder counts of the last ``window`` steps (int32)
     head: jax.Array  # the ring's next slot (int32)
@@ -98,7 +102,8 @@ def params_from_env(env: dict, motor: dict | None = None) -> NXTParams:
 def init(params: NXTParams, theta0=0.0, gyro_offset=600.0) -> NXTState:
     """The state before the first step: tilt ``theta0`` (rad), gyro offset ``gyro_offset``
     (counts, the calibration), an empty encoder window."""
-    return NXTState(theta=jnp.asarray(theta0, _F32), gyro_offset=jnp.asarray(gyro_offset, _F32),
+    return NXTState(theta=jnp.asarray(theta0, _F32), theta_init=jnp.asarray(theta0, _F32),
+                    gyro_offset=jnp.asarray(gyro_offset, _F32),
                     enc_sum=jnp.zeros(params.window, _I32), head=jnp.zeros((), _I32),
                     filled=jnp.zeros((), _I32))
 
@@ -110,8 +115,10 @@ def step(state: NXTState, raw: NXTRaw, dt, params: NXTParams):
     g = jnp.asarray(raw.gyro, _I32).astype(f)
     rate_counts = g - state.gyro_offset
     theta_dot = rate_counts * deg2rad
-    theta = state.theta + theta_dot * dt
-    offset = state.gyro_offset + (dt * f(params.gyro_lp_rate)) * rate_counts
+    a = dt * f(params.gyro_lp_rate)
+    theta = (state.theta + theta_dot * dt) - a * state.theta_init
+    theta_init = state.theta_init - a * state.theta_init
+    offset = state.gyro_offset + a * rate_counts
 
     w = params.window
     csum = jnp.asarray(raw.enc_l, _I32) + jnp.asarray(raw.enc_r, _I32)
@@ -123,7 +130,7 @@ def step(state: NXTState, raw: NXTRaw, dt, params: NXTParams):
     wheel = (f(0.5) * csum.astype(f)) * deg2rad
     R = f(params.R)
     obs = jnp.stack([theta, theta_dot, R * (wheel + theta), R * (wheel_rate + theta_dot)])
-    new = NXTState(theta=theta, gyro_offset=offset,
+    new = NXTState(theta=theta, theta_init=theta_init, gyro_offset=offset,
                    enc_sum=state.enc_sum.at[state.head].set(csum),
                    head=(state.head + 1) % w, filled=jnp.minimum(state.filled + 1, w))
     return new, obs.astype(f)
