@@ -1,12 +1,15 @@
 """The NXT unit of an exported ``nxtway`` controller (``controller_nxt.h``,
 ``controller_nxt.c``; docs/export.md, "The NXT unit"): C99, float32, no allocation. It
 takes the raw readings the NXT gives (the HiTechnic gyro's ADC count, both motor encoders
-in degrees, the battery in mV) and the time step, keeps its state in a struct the caller
-owns, and returns the PWM duty (-100..100) for both motors, through ``controller.h``'s
-``imqelm_force`` (the policy is written once). Its arithmetic is :mod:`imqelm_jax.nxt_io`'s,
-operation for operation and in the same order, so the two agree to the bit."""
+in degrees, the battery in mV), keeps its state (the observer's estimate) in a struct the
+caller owns, and returns the PWM duty (-100..100) for both motors, through
+``controller.h``'s ``imqelm_force`` (the policy is written once). Its arithmetic is
+:mod:`imqelm_jax.nxt_io`'s, operation for operation and in the same order, so the two agree
+to the bit; the observer's gain is designed here, host side, and written as constants."""
 
 from __future__ import annotations
+
+import numpy as np
 
 from imqelm_jax import nxt_io
 from imqelm_jax.export_c import _c
@@ -30,25 +33,29 @@ def c_unit_header(doc: dict, params: nxt_io.NXTParams) -> str:
         "",
         "#include <stdint.h>",
         "",
-        f"#define IMQELM_NXT_WINDOW {params.window} /* encoder-rate window, steps */",
+        "/* the sample time the observer is designed for: call imqelm_nxt_step every",
+        " * IMQELM_NXT_DT_MS milliseconds */",
+        f"#define IMQELM_NXT_DT_MS {round(params.dt * 1000)}",
         "",
         "typedef struct {",
-        "    float theta;       /* tilt estimate, rad */",
-        "    float theta_init;  /* the initial tilt the offset low-pass has not absorbed */",
-        "    float gyro_offset; /* gyro offset estimate, ADC counts */",
-        "    int32_t enc_sum[IMQELM_NXT_WINDOW]; /* left + right encoder counts, last steps */",
-        "    int32_t head;      /* the ring's next slot */",
-        "    int32_t filled;    /* ring entries in use (up to IMQELM_NXT_WINDOW) */",
+        "    /* the estimate {theta [rad], theta_dot [rad/s], x [m], x_dot [m/s], the gyro's",
+        "     * residual offset [rad/s]}: predicted for the coming sample */",
+        f"    float z[{nxt_io.NZ}];",
+        "    float gyro_offset; /* the gyro's calibrated offset, ADC counts */",
         "} imqelm_nxt_state;",
         "",
-        "/* before the first step: tilt theta0 (rad; 0 for a robot started upright) and the",
-        " * gyro's calibrated offset (ADC counts, the mean reading held still) */",
+        "/* before the first step: tilt theta0 (rad; 0 for a robot started upright), at rest,",
+        " * and the gyro's calibrated offset (ADC counts, the mean reading held still) */",
         "void imqelm_nxt_init(imqelm_nxt_state *s, float theta0, float gyro_offset);",
         "",
-        "/* one sample: updates the state and writes obs = {theta [rad], theta_dot [rad/s],",
-        " * x [m], x_dot [m/s]}; dt in s, the time since the last sample */",
+        "/* one sample: corrects the estimate with the readings and writes obs = {theta",
+        " * [rad], theta_dot [rad/s], x [m], x_dot [m/s]} */",
         "void imqelm_nxt_observe(imqelm_nxt_state *s, int32_t gyro_raw, int32_t enc_l,",
-        "                        int32_t enc_r, float dt, float obs[4]);",
+        "                        int32_t enc_r, float obs[4]);",
+        "",
+        "/* after the command: predicts the next sample from the duty sent (-100..100) at",
+        " * battery_mv */",
+        "void imqelm_nxt_command(imqelm_nxt_state *s, int32_t duty, int32_t battery_mv);",
         "",
         "/* the duty of force_newtons from a battery of battery_mv, saturated to +-100,",
         " * before rounding */",
@@ -57,18 +64,27 @@ def c_unit_header(doc: dict, params: nxt_io.NXTParams) -> str:
         "/* duty (|duty| <= 100) rounded half away from zero */",
         "int32_t imqelm_nxt_round(float duty);",
         "",
-        "/* all of it: the motor duty (-100..100) for this sample; call it every dt */",
+        "/* all of it: the motor duty (-100..100) for this sample */",
         "int32_t imqelm_nxt_step(imqelm_nxt_state *s, int32_t gyro_raw, int32_t enc_l,",
-        "                        int32_t enc_r, int32_t battery_mv, float dt);",
+        "                        int32_t enc_r, int32_t battery_mv);",
         "",
         "#endif /* IMQELM_CONTROLLER_NXT_H */",
         "",
     ])
 
 
+def _matrix(name: str, rows, comment: str) -> list[str]:
+    dims = f"[{len(rows)}]" + (f"[{len(rows[0])}]" if isinstance(rows[0], tuple) else "")
+    body = [("{" + ", ".join(_c(v) for v in r) + "}") if isinstance(r, tuple) else _c(r)
+            for r in rows]
+    return [f"/* {comment} */", f"static const float {name}{dims} = {{",
+            *(f"    {b}," for b in body), "};"]
+
+
 def c_unit_source(doc: dict, params: nxt_io.NXTParams) -> str:
-    """``controller_nxt.c``: :func:`imqelm_jax.nxt_io.step`, ``duty`` and ``round_duty`` in
-    C, the force from ``controller.h``."""
+    """``controller_nxt.c``: :func:`imqelm_jax.nxt_io.step`, ``command``, ``duty`` and
+    ``round_duty`` in C, the force from ``controller.h``."""
+    nz = nxt_io.NZ
     return "\n".join([
         "/* The NXT unit: imqelm_jax.nxt_io's operations in its order (keep -std=c99 or",
         " * -ffp-contract=off: a fused multiply-add rounds differently). docs/export.md. */",
@@ -77,47 +93,52 @@ def c_unit_source(doc: dict, params: nxt_io.NXTParams) -> str:
         "",
         f"static const float imqelm_nxt_deg2rad = {_c(nxt_io.DEG2RAD)};",
         f"static const float imqelm_nxt_R = {_c(params.R)}; /* wheel radius, m */",
+        f"static const float imqelm_nxt_inv_R = {_c(1.0 / params.R)};",
         "/* R R_m / (2 n K_t): the voltage whose stall force is one newton, V/N */",
         f"static const float imqelm_nxt_volt_per_newton = {_c(params.volt_per_newton)};",
-        "/* 1 / the gyro offset low-pass's time constant, 1/s */",
-        f"static const float imqelm_nxt_gyro_lp_rate = {_c(params.gyro_lp_rate)};",
+        "/* its inverse per duty and mV: the stall force of duty 1 at 1 mV, N */",
+        f"static const float imqelm_nxt_newton_per_duty_mv = "
+        f"{_c(nxt_io.newton_per_duty_mv(params))};",
+        *_matrix("imqelm_nxt_A", params.A, f"the planar model at dt = {params.dt:g} s "
+                 "(zero-order hold): s' = A s + B F"),
+        *_matrix("imqelm_nxt_B", params.B, "per newton"),
+        *_matrix("imqelm_nxt_L", params.L, "the steady-state Kalman gain on the innovation "
+                 "{gyro, encoders} (imqelm_jax.nxt_io.design_observer)"),
         "",
         "void imqelm_nxt_init(imqelm_nxt_state *s, float theta0, float gyro_offset) {",
-        "    int32_t i;",
-        "    s->theta = theta0;",
-        "    s->theta_init = theta0;",
+        "    s->z[0] = theta0;",
+        "    s->z[1] = 0.0f;",
+        "    s->z[2] = imqelm_nxt_R * theta0; /* the encoders read 0 here */",
+        "    s->z[3] = 0.0f;",
+        "    s->z[4] = 0.0f;",
         "    s->gyro_offset = gyro_offset;",
-        "    for (i = 0; i < IMQELM_NXT_WINDOW; ++i) s->enc_sum[i] = 0;",
-        "    s->head = 0;",
-        "    s->filled = 0;",
         "}",
         "",
         "void imqelm_nxt_observe(imqelm_nxt_state *s, int32_t gyro_raw, int32_t enc_l,",
-        "                        int32_t enc_r, float dt, float obs[4]) {",
-        "    float g = (float)gyro_raw;",
-        "    float rate_counts = g - s->gyro_offset;",
-        "    float theta_dot = rate_counts * imqelm_nxt_deg2rad;",
-        "    float a = dt * imqelm_nxt_gyro_lp_rate;",
-        "    float theta = (s->theta + theta_dot * dt) - a * s->theta_init;",
+        "                        int32_t enc_r, float obs[4]) {",
+        "    float y_g = ((float)gyro_raw - s->gyro_offset) * imqelm_nxt_deg2rad;",
         "    int32_t csum = enc_l + enc_r;",
-        "    int32_t n = s->filled < IMQELM_NXT_WINDOW ? s->filled : IMQELM_NXT_WINDOW;",
-        "    float wheel_rate = 0.0f, wheel;",
-        "    if (n > 0) {",
-        "        int32_t old = s->enc_sum[(s->head + IMQELM_NXT_WINDOW - n) % IMQELM_NXT_WINDOW];",
-        "        float moved = (0.5f * (float)(csum - old)) * imqelm_nxt_deg2rad;",
-        "        wheel_rate = moved / ((float)n * dt);",
+        "    float y_e = (0.5f * (float)csum) * imqelm_nxt_deg2rad;",
+        "    float e_g = y_g - (s->z[1] + s->z[4]);",
+        "    float e_e = y_e - (s->z[2] * imqelm_nxt_inv_R - s->z[0]);",
+        "    int32_t i;",
+        f"    for (i = 0; i < {nz}; ++i)",
+        "        s->z[i] = s->z[i] + (imqelm_nxt_L[i][0] * e_g + imqelm_nxt_L[i][1] * e_e);",
+        "    for (i = 0; i < 4; ++i) obs[i] = s->z[i];",
+        "}",
+        "",
+        "void imqelm_nxt_command(imqelm_nxt_state *s, int32_t duty, int32_t battery_mv) {",
+        "    /* the force the motors get: the saturation and the rounding are in the duty */",
+        "    float mv = (float)(battery_mv < 1 ? 1 : battery_mv);",
+        "    float force = ((float)duty * mv) * imqelm_nxt_newton_per_duty_mv;",
+        "    float n[4];",
+        "    int32_t i, j;",
+        "    for (i = 0; i < 4; ++i) {",
+        "        float acc = imqelm_nxt_A[i][0] * s->z[0];",
+        "        for (j = 1; j < 4; ++j) acc = acc + imqelm_nxt_A[i][j] * s->z[j];",
+        "        n[i] = acc + imqelm_nxt_B[i] * force;",
         "    }",
-        "    wheel = (0.5f * (float)csum) * imqelm_nxt_deg2rad;",
-        "    obs[0] = theta;",
-        "    obs[1] = theta_dot;",
-        "    obs[2] = imqelm_nxt_R * (wheel + theta);",
-        "    obs[3] = imqelm_nxt_R * (wheel_rate + theta_dot);",
-        "    s->theta = theta;",
-        "    s->theta_init = s->theta_init - a * s->theta_init;",
-        "    s->gyro_offset = s->gyro_offset + a * rate_counts;",
-        "    s->enc_sum[s->head] = csum;",
-        "    s->head = (s->head + 1) % IMQELM_NXT_WINDOW;",
-        "    if (s->filled < IMQELM_NXT_WINDOW) s->filled += 1;",
+        "    for (i = 0; i < 4; ++i) s->z[i] = n[i];",
         "}",
         "",
         "float imqelm_nxt_duty(float force_newtons, int32_t battery_mv) {",
@@ -137,10 +158,13 @@ def c_unit_source(doc: dict, params: nxt_io.NXTParams) -> str:
         "}",
         "",
         "int32_t imqelm_nxt_step(imqelm_nxt_state *s, int32_t gyro_raw, int32_t enc_l,",
-        "                        int32_t enc_r, int32_t battery_mv, float dt) {",
+        "                        int32_t enc_r, int32_t battery_mv) {",
         "    float obs[4];",
-        "    imqelm_nxt_observe(s, gyro_raw, enc_l, enc_r, dt, obs);",
-        "    return imqelm_nxt_round(imqelm_nxt_duty(imqelm_force(obs), battery_mv));",
+        "    int32_t duty;",
+        "    imqelm_nxt_observe(s, gyro_raw, enc_l, enc_r, obs);",
+        "    duty = imqelm_nxt_round(imqelm_nxt_duty(imqelm_force(obs), battery_mv));",
+        "    imqelm_nxt_command(s, duty, battery_mv);",
+        "    return duty;",
         "}",
         "",
     ])
@@ -151,3 +175,37 @@ def c_unit(doc: dict) -> dict[str, str]:
     params = nxt_io.params_from_env(doc["env"])
     return {"controller_nxt.h": c_unit_header(doc, params),
             "controller_nxt.c": c_unit_source(doc, params)}
+
+
+def lqr_header(gain, max_force: float) -> str:
+    """A ``controller.h`` whose ``imqelm_force`` is the linear state feedback ``F = k .
+    obs`` clipped to ``+-max_force`` (N; :mod:`imqelm_jax.lqr`), to fly the reference LQR
+    through the NXT unit; summed left to right in float32, as :class:`LinearPolicy`."""
+    k = [_c(v) for v in gain]
+    m = _c(max_force)
+    return "\n".join([
+        "/* the LQR (imqelm_jax.lqr) as controller.h's imqelm_force, for the NXT unit */",
+        "#ifndef IMQELM_CONTROLLER_H",
+        "#define IMQELM_CONTROLLER_H",
+        "static inline float imqelm_force(const float obs[4]) {",
+        f"    float f = (({k[0]} * obs[0] + {k[1]} * obs[1]) + {k[2]} * obs[2]) + "
+        f"{k[3]} * obs[3];",
+        f"    return f < -{m} ? -{m} : (f > {m} ? {m} : f);",
+        "}",
+        "#endif /* IMQELM_CONTROLLER_H */",
+        "",
+    ])
+
+
+class LinearPolicy:
+    """:func:`lqr_header`'s force in NumPy float32, the same operations in the same order
+    (the twin's policy where the C unit flies the LQR)."""
+
+    def __init__(self, gain, max_force: float):
+        self.k = np.asarray(gain, np.float32)
+        self.max_force = np.float32(max_force)
+
+    def force(self, obs):
+        o, k = np.asarray(obs, np.float32), self.k
+        f = ((k[0] * o[0] + k[1] * o[1]) + k[2] * o[2]) + k[3] * o[3]
+        return np.float32(min(max(f, -self.max_force), self.max_force))

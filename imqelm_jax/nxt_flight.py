@@ -2,6 +2,7 @@
 
     python -m imqelm_jax.nxt_flight --from export/
     python -m imqelm_jax.nxt_flight --from export/ --trials 4 --steps 15000 --twin
+    python -m imqelm_jax.nxt_flight --lqr          # the reference LQR through the unit
 
 The simulation (:mod:`envs.twip` with the exported robot's parameters) makes the NXT's raw
 readings (:mod:`envs.nxt_raw`: gyro ADC count, encoder degrees, battery mV), the unit turns
@@ -9,6 +10,9 @@ them into a PWM duty, and the duty drives both motors (duty -> voltage -> stall 
 inverse of the unit's conversion). The unit is the exported C (``controller_nxt.c``,
 compiled with the system C compiler) where one is found, else (or with ``--twin``) its JAX
 twin :mod:`imqelm_jax.nxt_io` with the NumPy policy (:mod:`imqelm_jax.numpy_controller`).
+With ``--lqr`` the policy is the reference LQR (:func:`imqelm_jax.lqr.force_gain`, designed
+on the linear model of the robot: the export's, or ``nxtway``'s without ``--from``) in
+place of the learned one, the unit otherwise the same.
 Each trial starts from a protocol initial state (``twip.reset``), the tilt estimate at the
 true initial tilt (a robot set down at a known tilt) and the gyro offset calibrated from a
 second of readings held still. Prints, per trial, the steps survived and the RMS of the
@@ -32,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs import nxt_raw, twip
-from imqelm_jax import numpy_controller, nxt_io
+from imqelm_jax import export_nxt, lqr, numpy_controller, nxt_io
 
 #: the flags the unit is built with here and in the tests (docs/export.md)
 CFLAGS = ("-std=c99", "-O2", "-Wall", "-Wextra", "-Werror")
@@ -94,12 +98,13 @@ class CUnit:
         self.state_size = int(self.lib.imqelm_nxt_probe_size())
         i32, f32, fp = ctypes.c_int32, ctypes.c_float, ctypes.POINTER(ctypes.c_float)
         self.lib.imqelm_nxt_init.argtypes = [ctypes.c_void_p, f32, f32]
-        self.lib.imqelm_nxt_observe.argtypes = [ctypes.c_void_p, i32, i32, i32, f32, fp]
+        self.lib.imqelm_nxt_observe.argtypes = [ctypes.c_void_p, i32, i32, i32, fp]
+        self.lib.imqelm_nxt_command.argtypes = [ctypes.c_void_p, i32, i32]
         self.lib.imqelm_nxt_duty.argtypes = [f32, i32]
         self.lib.imqelm_nxt_duty.restype = f32
         self.lib.imqelm_nxt_round.argtypes = [f32]
         self.lib.imqelm_nxt_round.restype = i32
-        self.lib.imqelm_nxt_step.argtypes = [ctypes.c_void_p, i32, i32, i32, i32, f32]
+        self.lib.imqelm_nxt_step.argtypes = [ctypes.c_void_p, i32, i32, i32, i32]
         self.lib.imqelm_nxt_step.restype = i32
         self.lib.imqelm_nxt_probe_force.argtypes = [fp]
         self.lib.imqelm_nxt_probe_force.restype = f32
@@ -110,47 +115,50 @@ class CUnit:
         self._copy = ctypes.create_string_buffer(self.state_size)
         self.lib.imqelm_nxt_init(self._state, theta0, gyro_offset)
 
-    def step(self, gyro: int, enc_l: int, enc_r: int, battery_mv: int, dt: float) -> Step:
+    def step(self, gyro: int, enc_l: int, enc_r: int, battery_mv: int) -> Step:
+        # the parts on a copy of the state (to record them), the whole step on the state
         ctypes.memmove(self._copy, self._state, len(self._state))
-        self.lib.imqelm_nxt_observe(self._copy, gyro, enc_l, enc_r, dt, self._obs)
+        self.lib.imqelm_nxt_observe(self._copy, gyro, enc_l, enc_r, self._obs)
         force = self.lib.imqelm_nxt_probe_force(self._obs)
         duty_f = self.lib.imqelm_nxt_duty(force, battery_mv)
-        duty = self.lib.imqelm_nxt_step(self._state, gyro, enc_l, enc_r, battery_mv, dt)
+        duty = self.lib.imqelm_nxt_step(self._state, gyro, enc_l, enc_r, battery_mv)
         return Step(int(duty), np.frombuffer(self._obs, np.float32).copy(),
                     float(force), float(duty_f))
 
 
 class TwinUnit:
-    """The JAX twin (:mod:`imqelm_jax.nxt_io`) with the NumPy policy."""
+    """The JAX twin (:mod:`imqelm_jax.nxt_io`) with the NumPy policy (the LQR's for an
+    :func:`lqr_doc`)."""
 
     def __init__(self, doc: dict):
-        self.ctl = numpy_controller.from_dict(doc)
+        if "lqr_gain" in doc:
+            self.ctl = export_nxt.LinearPolicy(doc["lqr_gain"], doc["max_force_N"])
+        else:
+            self.ctl = numpy_controller.from_dict(doc)
         self.params = nxt_io.params_from_env(doc["env"])
         p = self.params
-        self._observe = jax.jit(lambda s, g, l, r, dt: nxt_io.step(
-            s, nxt_io.NXTRaw(g, l, r), dt, p))
+        self._observe = jax.jit(lambda s, g, l, r: nxt_io.step(s, nxt_io.NXTRaw(g, l, r), p))
         self._duty = jax.jit(lambda f, mv: (lambda d: (d, nxt_io.round_duty(d)))(
             nxt_io.duty(f, mv, p)))
+        self._command = jax.jit(lambda s, d, mv: nxt_io.command(s, d, mv, p))
 
     def init(self, theta0: float, gyro_offset: float) -> None:
         self.state = nxt_io.init(self.params, theta0, gyro_offset)
 
-    def step(self, gyro: int, enc_l: int, enc_r: int, battery_mv: int, dt: float) -> Step:
+    def step(self, gyro: int, enc_l: int, enc_r: int, battery_mv: int) -> Step:
         self.state, obs = self._observe(self.state, np.int32(gyro), np.int32(enc_l),
-                                        np.int32(enc_r), np.float32(dt))
+                                        np.int32(enc_r))
         obs = np.asarray(obs)
         force = np.float32(self.ctl.force(obs))
         duty_f, duty = self._duty(force, np.int32(battery_mv))
+        self.state = self._command(self.state, duty, np.int32(battery_mv))
         return Step(int(duty), obs, float(force), float(duty_f))
 
 
 def robot_params(env: dict) -> twip.TWIPParams:
     """The simulated robot of an exported ``env``; its readings come from
     :mod:`envs.nxt_raw`, so the env's own sensor model is off (``sensors=0``)."""
-    static = {"substeps", "sensors"}
-    names = set(twip.TWIPParams.__dataclass_fields__)
-    fields = {k: (int(v) if k in static else float(v)) for k, v in env.items() if k in names}
-    return twip.TWIPParams(**fields).replace(sensors=0)
+    return nxt_io.robot_params(env).replace(sensors=0)
 
 
 class Simulator:
@@ -205,7 +213,7 @@ def fly(unit, sim: Simulator, y0, key, steps: int = 15000, gyro_offset: float = 
     states, rows, done = [np.asarray(y0)], [], False
     for t in range(steps):
         r = [int(v) for v in raw]
-        s = unit.step(r[0], r[1], r[2], r[3], sim.dt)
+        s = unit.step(r[0], r[1], r[2], r[3])
         rows.append((r, s))
         state, raw, done = sim.advance(state, np.int32(s.duty), model,
                                        jax.random.fold_in(key, t + 2), np.int32(t))
@@ -242,12 +250,47 @@ def load_doc(folder) -> dict:
     return doc
 
 
+def nxtway_env() -> dict:
+    """The env of the robot as built (``nxtway``'s default params) as an export has it."""
+    from envs import nxtway
+
+    p = nxtway.default_params()
+    return {k: (v if isinstance(v, int) else float(v)) for k, v in
+            ((k, getattr(p, k)) for k in twip.TWIPParams.__dataclass_fields__)}
+
+
+def lqr_doc(env: dict | None = None) -> dict:
+    """A controller document of the reference LQR (:func:`imqelm_jax.lqr.force_gain` of
+    the robot ``env``, default :func:`nxtway_env`), enough for the NXT unit and
+    :class:`TwinUnit`: ``lqr_gain`` (N per rad, rad/s, m, m/s) and ``max_force_N``."""
+    env = nxtway_env() if env is None else env
+    p = robot_params(env)
+    return {"provenance": {"algorithm": "lqr", "run_index": 0, "seed": 0, "env": "nxtway"},
+            "env": env, "lqr_gain": [float(v) for v in lqr.force_gain(p)],
+            "max_force_N": float(p.max_force)}
+
+
+def write_lqr_unit(doc: dict, folder) -> Path:
+    """The NXT unit of an :func:`lqr_doc` in ``folder``: its ``controller.h``
+    (:func:`imqelm_jax.export_nxt.lqr_header`) and ``controller_nxt.h``, ``.c``."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    files = {"controller.h": export_nxt.lqr_header(doc["lqr_gain"], doc["max_force_N"]),
+             **export_nxt.c_unit(doc)}
+    for name, text in files.items():
+        (folder / name).write_text(text)
+    return folder
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m imqelm_jax.nxt_flight", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--from", dest="src", required=True, metavar="EXPORT_DIR",
+    ap.add_argument("--from", dest="src", default=None, metavar="EXPORT_DIR",
                     help="an export folder of an nxtway controller (python -m "
-                         "imqelm_jax.export)")
+                         "imqelm_jax.export); optional with --lqr")
+    ap.add_argument("--lqr", action="store_true",
+                    help="fly the reference LQR through the unit in place of the learned "
+                         "controller (the robot: the export's, else nxtway's)")
     ap.add_argument("--trials", type=int, default=3, help="flights, from protocol initial "
                     "states (1 to 1000; default 3)")
     ap.add_argument("--steps", type=int, default=15000, help="samples per flight "
@@ -271,13 +314,22 @@ def main(argv=None) -> int:
         if not lo <= v <= hi:
             print(f"error: {name} is {v}, expected {lo} to {hi}", file=sys.stderr)
             return 2
+    if a.src is None and not a.lqr:
+        print("error: --from is required (an export folder), or pass --lqr", file=sys.stderr)
+        return 2
     try:
-        doc = load_doc(a.src)
+        doc = load_doc(a.src) if a.src is not None else None
         with tempfile.TemporaryDirectory() as tmp:
+            folder = a.src
+            if a.lqr:
+                doc = lqr_doc(doc["env"] if doc else None)
+                folder = write_lqr_unit(doc, Path(tmp) / "lqr")
+            policy = "the LQR" if a.lqr else "the exported controller"
             if a.twin or compiler() is None:
-                unit, what = TwinUnit(doc), "JAX twin (imqelm_jax.nxt_io)"
+                unit, what = TwinUnit(doc), f"JAX twin (imqelm_jax.nxt_io), {policy},"
             else:
-                unit, what = CUnit(build_library(a.src, tmp)), "C unit (controller_nxt.c)"
+                unit = CUnit(build_library(folder, tmp))
+                what = f"C unit (controller_nxt.c), {policy},"
             sim = Simulator(doc["env"])
             print(f"{what} on the simulated nxtway, {a.trials} flights of {a.steps} steps "
                   f"({a.steps * sim.dt:g} s); gyro offset {a.gyro_offset:g} counts, drift "

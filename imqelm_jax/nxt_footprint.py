@@ -11,7 +11,7 @@
   once on ``imqelm_nxt_step``'s call chain; the C library's ``tanhf``/``expf`` and, on
   the ARM, the soft-float routines are not counted);
 * **floating-point operations a step**: the unit's source compiled as C++ with ``float``
-  a counting type, run for a few steps, the last (window filled) counted: additions and
+  a counting type, run for three steps, the last counted (every step costs the same): additions and
   subtractions, multiplications, divisions, comparisons, int-float conversions and calls
   of ``tanhf``/``expf``/``fabsf``. Needs ``g++``.
 """
@@ -66,9 +66,9 @@ int main(void) {
     imqelm_nxt_state s;
     int k, d = 0;
     imqelm_nxt_init(&s, 0.0f, 600.0f);
-    for (k = 0; k < IMQELM_NXT_WINDOW + 2; ++k) {
+    for (k = 0; k < 3; ++k) {
         n_add = n_mul = n_div = n_cmp = n_cvt = n_fn = 0;
-        d += imqelm_nxt_step(&s, 603 + k % 3, 2 * k, 2 * k + 1, 7900, 0.01f);
+        d += imqelm_nxt_step(&s, 603 + k % 3, 2 * k, 2 * k + 1, 7900);
     }
     printf("%lu %lu %lu %lu %lu %lu %d\n", n_add, n_mul, n_div, n_cmp, n_cvt, n_fn, d);
     return 0;
@@ -111,7 +111,7 @@ def measure_target(folder, cc: str, size_tool: str, flags=(), work=None) -> dict
 
 
 def count_flops(folder, cxx: str = "g++", work=None) -> dict:
-    """Floating-point operations of one step of the unit in ``folder`` (window filled)."""
+    """Floating-point operations of one step of the unit in ``folder``."""
     folder = Path(folder).resolve()
     work = Path(work or tempfile.mkdtemp())
     src, exe = work / "count.cpp", work / "count"

@@ -71,14 +71,14 @@ def _raw_sequence(unit, doc, steps):
 
 
 def test_c_equals_twin(unit, doc):
-    """Fed the same 15000 raw readings, the C unit's observation equals the twin's to the
-    bit, its duty before rounding equals the twin's duty of the same force, and its
-    command the twin's command wherever the policy is not at a tie between two levels."""
+    """Fed the same 15000 raw readings (and predicting with the same commands), the C
+    unit's observation equals the twin's to the bit, its duty before rounding equals the
+    twin's duty of the same force, and its command the twin's command wherever the policy
+    is not at a tie between two levels."""
     raw = _raw_sequence(unit, doc, STEPS)
-    dt = np.float32(doc["env"]["dt"])
     theta0, offset = 0.01, 601.0
     unit.init(theta0, offset)
-    got = [unit.step(*map(int, r), float(dt)) for r in raw]
+    got = [unit.step(*map(int, r)) for r in raw]
     c_obs = np.asarray([s.obs for s in got])
     c_force = np.asarray([s.force for s in got], np.float32)
     c_duty_f = np.asarray([s.duty_f for s in got], np.float32)
@@ -87,20 +87,24 @@ def test_c_equals_twin(unit, doc):
     p = nxt_io.params_from_env(doc["env"])
     r = jnp.asarray(raw)
 
-    @jax.jit
-    def twin(raw):
-        def body(s, x):
-            return nxt_io.step(s, nxt_io.NXTRaw(x[0], x[1], x[2]), dt, p)
-        return jax.lax.scan(body, nxt_io.init(p, theta0, offset), raw)[1]
+    d = jnp.asarray(c_duty)
 
-    obs = np.asarray(twin(r))
-    # jitted, XLA's CPU compiler fuses multiply-adds (one rounding fewer); the tilt integrator
-    # accumulates those ulps (2e-5 rad in 15000 steps)
-    np.testing.assert_allclose(c_obs, obs, rtol=1e-5, atol=5e-5)
+    @jax.jit
+    def twin(raw, duty):
+        def body(s, x):
+            s, o = nxt_io.step(s, nxt_io.NXTRaw(x[0][0], x[0][1], x[0][2]), p)
+            return nxt_io.command(s, x[1], x[0][3], p), o
+        return jax.lax.scan(body, nxt_io.init(p, theta0, offset), (raw, duty))[1]
+
+    obs = np.asarray(twin(r, d))
+    # jitted, XLA's CPU compiler fuses multiply-adds (one rounding fewer); the observer is
+    # stable, so those ulps stay ulps
+    np.testing.assert_allclose(c_obs, obs, rtol=1e-4, atol=1e-5)
     s = nxt_io.init(p, theta0, offset)
     for t in range(300):  # op by op, each rounded as in C: to the bit
-        s, o = nxt_io.step(s, nxt_io.NXTRaw(*r[t, :3]), dt, p)
+        s, o = nxt_io.step(s, nxt_io.NXTRaw(*r[t, :3]), p)
         np.testing.assert_array_equal(c_obs[t], np.asarray(o))
+        s = nxt_io.command(s, d[t], r[t, 3], p)
     duty_f = np.asarray(jax.jit(jax.vmap(lambda f, mv: nxt_io.duty(f, mv, p)))(c_force, r[:, 3]))
     np.testing.assert_allclose(c_duty_f, duty_f, rtol=1e-6)
     np.testing.assert_array_equal(c_duty, np.asarray(jax.jit(nxt_io.round_duty)(c_duty_f)))
@@ -109,7 +113,7 @@ def test_c_equals_twin(unit, doc):
     u = np.asarray([ctl.actor_level(o) for o in c_obs])
     gap = np.sort(np.abs(u[:, None] - ctl.force_levels[None, :]), axis=1)
     ok = gap[:, 1] - gap[:, 0] > 1e-4
-    assert ok.sum() >= STEPS - 20
+    assert ok.sum() >= STEPS - STEPS // 200
     py_force = np.asarray([ctl.force(o) for o in c_obs], np.float32)
     np.testing.assert_array_equal(c_force[ok], py_force[ok])
     twin_duty = np.asarray(jax.jit(lambda f, mv: nxt_io.round_duty(nxt_io.duty(f, mv, p)))(
@@ -120,8 +124,8 @@ def test_c_equals_twin(unit, doc):
     assert len(np.unique(c_duty)) >= 5 and np.abs(c_duty).max() <= 100
 
 
-def test_rounding_and_saturation(unit):
-    p = nxt_io.NXTParams(R=0.04, volt_per_newton=0.42, window=4)
+def test_rounding_and_saturation(unit, doc):
+    p = nxt_io.params_from_env(doc["env"])._replace(volt_per_newton=0.42)
     d = np.asarray([0.5, -0.5, 1.5, -1.5, 2.4999998, -2.4999998, 99.5, 0.49999997, 0.0,
                     -0.0, 3.5000002], np.float32)
     want = np.asarray([1, -1, 2, -2, 2, -2, 100, 0, 0, 0, 4], np.int32)
@@ -146,37 +150,75 @@ def test_duty_is_the_models_voltage(doc):
     assert abs(full - 100.0) < 1e-3
 
 
-def test_closed_loop_flies(unit, doc):
-    """The C unit flies the simulated nxtway from protocol initial states on the raw
-    readings (gyro offset 601.3 counts, calibrated, battery 8000 mV) for at least 10 s
-    each. (It does not yet balance the protocol's 15000 steps: test_balances_15000.)"""
+def _flights(unit, doc, steps, starts=3, seed=0):
     sim = nxt_flight.Simulator(doc["env"])
-    for i in range(3):
-        k = jax.random.fold_in(jax.random.PRNGKey(0), i)
+    for i in range(starts):
+        k = jax.random.fold_in(jax.random.PRNGKey(seed), i)
         y0 = sim.initial_state(jax.random.fold_in(k, 0))
-        f = nxt_flight.fly(unit, sim, y0, jax.random.fold_in(k, 1), 1000)
+        yield y0, sim, nxt_flight.fly(unit, sim, y0, jax.random.fold_in(k, 1), steps)
+
+
+@pytest.fixture(scope="module")
+def lqr_unit(tmp_path_factory):
+    """The reference LQR (designed on nxtway's nominal linear model) as the unit's policy."""
+    doc = nxt_flight.lqr_doc()
+    folder = nxt_flight.write_lqr_unit(doc, tmp_path_factory.mktemp("lqr") / "unit")
+    return nxt_flight.CUnit(nxt_flight.build_library(folder, folder)), doc
+
+
+def test_closed_loop_flies(unit, doc):
+    """The C unit with the learned controller flies the simulated nxtway from protocol
+    initial states on the raw readings (gyro offset 601.3 counts, calibrated, battery
+    8000 mV) for 10 s each (15000 steps: test_balances_15000, slow)."""
+    for i, (_, _, f) in enumerate(_flights(unit, doc, 1000)):
         assert f.steps == 1000 and not f.fell, (i, f.steps)
         assert np.all(np.abs(f.duty) <= 100)
 
 
+def test_observer_estimate(lqr_unit):
+    """On closed-loop flights of the LQR through the C unit, after the first second (the
+    initial rates are unknown to it) the observer's RMS errors are within a few times the
+    sensors' own: tilt 4 mrad (the integrated gyro noise), tilt rate 0.04 rad/s (the gyro's
+    0.02), travel 2 mm (R times the tilt's, plus the encoders' 1 degree, 0.7 mm) and speed
+    6 mm/s (a window-differenced wheel speed's step is 17 mm/s), and the speed error is
+    a quarter of the training env's reading's step."""
+    unit, doc = lqr_unit
+    for y0, sim, f in _flights(unit, doc, 1500):
+        assert not f.fell
+        true = f.states[:-1, :4].copy()
+        true[:, 2] -= y0[2] - sim.params.R * y0[0]  # the unit's x is 0 at R theta0
+        rms = np.sqrt(np.mean((f.obs - true)[100:].astype(np.float64) ** 2, axis=0))
+        assert np.all(rms < [0.004, 0.04, 0.002, 0.006]), rms
+        assert rms[3] < 0.25 * float(doc["env"]["R"] * doc["env"]["speed_res"]), rms
+
+
+def test_lqr_balances(lqr_unit):
+    """The LQR flown through the C unit balances 3000 steps from 3 protocol starts without
+    the chatter of the window-differenced speed (RMS tilt rate 3.8 rad/s there)."""
+    unit, doc = lqr_unit
+    for i, (_, _, f) in enumerate(_flights(unit, doc, 3000)):
+        assert f.steps == 3000 and not f.fell, (i, f.steps)
+        assert f.rms_theta_dot < 0.2, (i, f.rms_theta_dot)
+
+
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="the tilt estimate integrated from the gyro and the "
-                   "40 ms wheel-speed window make the learned controller drift out of the "
-                   "floor or fall within about 50 s (docs/export.md)")
+def test_lqr_balances_15000(lqr_unit):
+    unit, doc = lqr_unit
+    for i, (_, _, f) in enumerate(_flights(unit, doc, STEPS)):
+        assert not f.fell and f.steps == STEPS, (i, f.steps)
+        assert f.rms_theta_dot < 0.2, (i, f.rms_theta_dot)
+
+
+@pytest.mark.slow
 def test_balances_15000(unit, doc):
-    sim = nxt_flight.Simulator(doc["env"])
-    for i in range(3):
-        k = jax.random.fold_in(jax.random.PRNGKey(0), i)
-        y0 = sim.initial_state(jax.random.fold_in(k, 0))
-        f = nxt_flight.fly(unit, sim, y0, jax.random.fold_in(k, 1), STEPS)
-        assert not f.fell, (i, f.steps)
+    for i, (_, _, f) in enumerate(_flights(unit, doc, STEPS)):
+        assert not f.fell and f.steps == STEPS, (i, f.steps)
 
 
 def test_footprint(exported):
     fp = nxt_footprint.footprint(exported)
     host = fp["host"]
-    assert host["state_bytes"] == 4 * (3 + nxt_io.params_from_env(
-        json.loads((exported / "controller.json").read_text())["env"]).window + 2)
+    assert host["state_bytes"] == 4 * (nxt_io.NZ + 1)
     assert 500 < host["flash_bytes"] < 20000 and host["stack_bytes"] > 0
     if shutil.which("g++"):
         s = fp["per_step"]
@@ -190,3 +232,8 @@ def test_cli_flight(exported, capsys):
     assert "C unit" in out and "1 of 1 flights balanced 200 steps" in out
     assert nxt_flight.main(["--from", str(exported), "--steps", "0"]) == 2
     assert "--steps is 0, expected 1 to 1000000" in capsys.readouterr().err
+    assert nxt_flight.main(["--lqr", "--trials", "1", "--steps", "200", "--twin"]) == 0
+    out = capsys.readouterr().out
+    assert "JAX twin" in out and "the LQR" in out and "1 of 1 flights balanced" in out
+    assert nxt_flight.main(["--steps", "200"]) == 2
+    assert "--from is required" in capsys.readouterr().err
