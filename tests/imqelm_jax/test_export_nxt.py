@@ -203,6 +203,7 @@ def test_lqr_balances(lqr_unit):
 
 @pytest.mark.slow
 def test_lqr_balances_15000(lqr_unit):
+    """The LQR through the C unit balances the protocol's 15000 steps from 3 starts."""
     unit, doc = lqr_unit
     for i, (_, _, f) in enumerate(_flights(unit, doc, STEPS)):
         assert not f.fell and f.steps == STEPS, (i, f.steps)
@@ -211,6 +212,8 @@ def test_lqr_balances_15000(lqr_unit):
 
 @pytest.mark.slow
 def test_balances_15000(unit, doc):
+    """The learned controller through the C unit balances the protocol's 15000 steps from
+    3 starts (the 40 ms window's estimate let it fall or leave the floor within 50 s)."""
     for i, (_, _, f) in enumerate(_flights(unit, doc, STEPS)):
         assert not f.fell and f.steps == STEPS, (i, f.steps)
 
