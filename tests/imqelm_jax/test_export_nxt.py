@@ -148,6 +148,29 @@ def test_duty_is_the_models_voltage(doc):
     np.testing.assert_allclose(np.asarray(back), np.asarray(forces), rtol=1e-5, atol=1e-6)
     full = float(nxt_io.duty(params.max_force, 1000 * twip.motor_constants()["v_max"], p))
     assert abs(full - 100.0) < 1e-3
+    # the observer predicts with the integer duty's force, the motor model's
+    duties = jnp.arange(-100, 101, 7)
+    mine = duties.astype(jnp.float32) * 7600 * nxt_io.newton_per_duty_mv(p)
+    np.testing.assert_allclose(np.asarray(mine), np.asarray(nxt_raw.drive_force(
+        duties, 7600, params)), rtol=1e-5, atol=1e-6)
+
+
+def test_observer_design(doc, exported):
+    """The observer's error dynamics ``(I - L C) A`` are stable on the model, and the C
+    unit holds the gain the twin uses, to the float."""
+    A4, B4, L = nxt_io.design_observer(doc["env"])
+    A = np.eye(5)
+    A[:4, :4] = A4
+    R = float(doc["env"]["R"])
+    C = np.array([[0, 1, 0, 0, 1], [-1, 0, 1 / R, 0, 0]], float)
+    rho = np.abs(np.linalg.eigvals((np.eye(5) - L @ C) @ A)).max()
+    assert rho < 0.999, rho
+    # a steady-state gain corrects the gyro's rate mostly into theta_dot, its offset slowly
+    assert 0.5 < L[1, 0] < 1.0 and 0 < abs(L[4, 0]) < 0.05
+    src = (exported / "controller_nxt.c").read_text()
+    p = nxt_io.params_from_env(doc["env"])
+    for row in p.L:
+        assert "{" + ", ".join(f"{v:.9e}f" for v in row) + "}" in src
 
 
 def _flights(unit, doc, steps, starts=3, seed=0):
