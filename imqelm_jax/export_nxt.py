@@ -103,7 +103,7 @@ def c_unit_source(doc: dict, params: nxt_io.NXTParams) -> str:
                  "(zero-order hold): s' = A s + B F"),
         *_matrix("imqelm_nxt_B", params.B, "per newton"),
         *_matrix("imqelm_nxt_L", params.L, "the steady-state Kalman gain on the innovation "
-                 "{gyro, encoders} (imqelm_jax.nxt_io.design_observer)"),
+                 "{gyro, encoders}\n * (imqelm_jax.nxt_io.design_observer)"),
         "",
         "void imqelm_nxt_init(imqelm_nxt_state *s, float theta0, float gyro_offset) {",
         "    s->z[0] = theta0;",
