@@ -19,7 +19,7 @@ What it transcribes, per step, for ``imqelm.IMQELMConfig``'s defaults (the "pape
   ``critic='rls'`` the RLS fit of the eq. 7 target), with eq. 1's H and eq. 6's R on
   ``V(s')`` (a fall valued ``fall_scale`` times ``-1/(1-gamma)``);
 * the action ELM's RLS update toward ``u + actor_step F(s)`` (or the greedy level),
-  clipped to ``imqelm.ACTOR_CLIP``, F shrunk by ``actor_deadband`` (a soft threshold);
+  clipped to ``actor_clip``, F shrunk by ``actor_deadband`` (a soft threshold);
 * all of it twice with ``mirror``: the transition, then ``(-s, -a, r, -s')`` on the
   updated weights; an update with a non-finite result is dropped;
 * after a fall: the noise decayed, and with ``reinit_when_stuck`` both ELMs re-drawn when
@@ -55,8 +55,6 @@ import numpy as np
 from benchmarks.numpy_robot import Params, activate, fallen_value, run_protocol
 
 _NORMAL = statistics.NormalDist()
-#: ``imqelm.ACTOR_CLIP``: |a*| of the action ELM's target (a module that imports JAX)
-ACTOR_CLIP = 2.0
 _SQRT2 = math.sqrt(2.0)
 
 
@@ -221,7 +219,7 @@ class Agent:
             a_star = u_now
         else:
             a_star = float(self.levels[np.argmax((self.levels - abar2) * f_s)])
-        a_star = min(max(a_star, -ACTOR_CLIP), ACTOR_CLIP)
+        a_star = min(max(a_star, -c.actor_clip), c.actor_clip)
         a_beta, a_p = _rls(self.a_beta, self.a_p, h_a, a_star, c.actor_forgetting)
         self.q_vec, self.q_p, self.q_b, self.a_beta, self.a_p = q_vec, q_p, q_b, a_beta, a_p
 
@@ -231,6 +229,8 @@ class Agent:
         if self.cfg.learn and not self.committed:
             saved = (self.q_vec, self.q_p, self.q_b, self.a_beta, self.a_p, self.z.copy())
             level = float(self.levels[action])
+            if self.cfg.rate_cost:  # imqelm.observe: the reward less the rate's cost
+                r_ex = r_ex - self.cfg.rate_cost * float(next_obs[1]) ** 2
             with np.errstate(all="ignore"):  # a blow-up is dropped below
                 self.learn(obs, level, r_ex, next_obs, terminal)
                 if self.cfg.mirror:

@@ -58,8 +58,6 @@ PLAIN_IS_XI_ZERO = True
 #: the action ELM's hidden thresholds ~ U[-b, b] (its own; the evaluation ELM's are the
 #: config's ``bias_range``)
 ACTOR_BIAS_RANGE = 1.0
-#: the improved action a* (eq. 8) is clipped to +-this (fractions of the force limit)
-ACTOR_CLIP = 2.0
 
 
 class IMQELMState(NamedTuple):
@@ -76,8 +74,6 @@ class IMQELMState(NamedTuple):
     # (2, 2(n + 1)) LSTD(lambda)'s eligibility traces, of the transitions and of their
     # mirrors (critic_lambda > 0 only)
     trace: chex.Array | None = None
-    # the force level applied at the trial's previous step (force_change_cost > 0 only)
-    last_level: chex.Array | None = None
 
 
 class Kept(NamedTuple):
@@ -114,24 +110,7 @@ def init(key: chex.PRNGKey, cfg: IMQELMConfig) -> IMQELMState:
                        lengths=jnp.zeros((cfg.stuck_history,), jnp.int32), key=kr,
                        kept=Kept(q, actor, q_rls, a_rls, jnp.zeros((), bool))
                        if cfg.keep_after else None,
-                       trace=_fresh_trace(cfg), last_level=_fresh_last(cfg))
-
-
-def _fresh_last(cfg: IMQELMConfig):
-    """The previous level at a trial's start: 0, the motors off (None without
-    ``force_change_cost``)."""
-    return jnp.zeros((), jnp.float32) if cfg.force_change_cost else None
-
-
-def action_cost(level, last_level, cfg: IMQELMConfig):
-    """What the smooth-action terms take off the extrinsic reward: ``force_cost a^2 +
-    force_change_cost (a - a_prev)^2`` (0 with both off)."""
-    cost = jnp.zeros((), jnp.float32)
-    if cfg.force_cost:
-        cost = cost + cfg.force_cost * level * level
-    if cfg.force_change_cost:
-        cost = cost + cfg.force_change_cost * (level - last_level) ** 2
-    return cost
+                       trace=_fresh_trace(cfg))
 
 
 def _traced(cfg: IMQELMConfig) -> bool:
@@ -274,7 +253,7 @@ def _improved(u_now, f_s, abar, cfg: IMQELMConfig):
         a_star = levels[jnp.argmax((levels - abar) * f_s)]
         if cfg.actor_deadband:
             a_star = jnp.where(f_s == 0, u_now, a_star)
-    return jnp.clip(a_star, -ACTOR_CLIP, ACTOR_CLIP)
+    return jnp.clip(a_star, -cfg.actor_clip, cfg.actor_clip)
 
 
 def lstd_update(rls: elm.RLSState, z, v, r_eff, forgetting):
@@ -361,16 +340,10 @@ def observe(state: IMQELMState, obs, action, r_ex, next_obs, terminal, active,
     """Steps 4 to 7 for one transition ``(s, a, r, s')``: V(t), H (eq. 1), R (eq. 6), the
     TD error (eq. 4), then one recursive closed-form solve of each ELM; with ``mirror``,
     a second one for the mirrored transition ``(-s, -a, r, -s')``, which the robot's
-    fore-aft symmetry makes as real as the first. With ``force_cost`` or
-    ``force_change_cost`` the extrinsic reward is first less :func:`action_cost`, with
-    ``rate_cost`` less ``rate_cost theta_dot'^2`` at the state reached."""
+    fore-aft symmetry makes as real as the first. With ``rate_cost`` the extrinsic reward
+    is first less ``rate_cost theta_dot'^2`` at the state reached."""
     f32 = jnp.float32
     level = _levels(cfg)[action]
-    prior = state  # what a step that learns nothing leaves
-    if cfg.force_cost or cfg.force_change_cost:
-        r_ex = r_ex - action_cost(level, state.last_level, cfg)
-        if cfg.force_change_cost:
-            state = state._replace(last_level=level)
     if cfg.rate_cost:
         r_ex = r_ex - cfg.rate_cost * next_obs[1] * next_obs[1]
     new, diag = _learn(state, obs, level, r_ex, next_obs, terminal, cfg)
@@ -388,7 +361,7 @@ def observe(state: IMQELMState, obs, action, r_ex, next_obs, terminal, active,
     learned = finite & cfg.learn
     if cfg.commit_after:
         learned = learned & ~_committed(state, cfg)
-    new = _tick(jax.tree.map(lambda a, b: jnp.where(learned, a, b), new, prior), prior,
+    new = _tick(jax.tree.map(lambda a, b: jnp.where(learned, a, b), new, state), state,
                 active, cfg)
     info = StepInfo(v=v_next.astype(f32), h=h.astype(f32), big_r=big_r.astype(f32),
                     td=td.astype(f32), r_in=motivation.internal_error(u_now, a_star).astype(f32))
@@ -432,7 +405,7 @@ def end_trial(state: IMQELMState, active, cfg: IMQELMConfig) -> IMQELMState:
     lengths = jnp.concatenate([state.lengths[1:], state.trial_t[None]])
     new = state._replace(trial_t=jnp.zeros((), jnp.int32), lengths=lengths,
                          sigma=jnp.maximum(state.sigma * cfg.noise_decay, cfg.min_noise),
-                         trace=_fresh_trace(cfg), last_level=_fresh_last(cfg))
+                         trace=_fresh_trace(cfg))
     return jax.tree.map(lambda a, b: jnp.where(active, a, b), new, state)
 
 

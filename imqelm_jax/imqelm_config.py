@@ -101,6 +101,13 @@ class IMQELMConfig:
     actor_forgetting: float = 0.999
     actor_target: str = "gradient"  # "gradient": u + actor_step F; "greedy": argmax_a Q
     actor_step: float = 1.0
+    # a* (eq. 8) is clipped to +-this (fractions of the force limit). F is linear in the
+    # force (Q = V + (a - abar) F has no curvature in a), so the action ELM climbs it to
+    # the clip wherever F is not 0: the clip sets how far beyond the level set the target
+    # goes, and so how steep the fitted u(s) is where F changes sign. 2 (twice the
+    # paper preset's largest level); on the robot as built, whose levels end at 0.25, 0.5:
+    # a tenth of the chatter (docs/ablations.md)
+    actor_clip: float = 2.0
     # the action ELM follows only the part of F beyond this (a soft threshold, in force
     # levels: F -> sign(F) max(0, |F| - actor_deadband)). F is fitted from the exploration
     # noise alone, so where the true slope is nil its estimate is noise, and an action ELM
@@ -109,16 +116,11 @@ class IMQELMConfig:
     # (0: every F is followed). 0.1, a force level's width, measured on 256
     # seeds: median falls 11 -> 9, frozen nominal 98.4 -> 99.8 % (docs/ablations.md)
     actor_deadband: float = 0.1
-    # smooth action: the extrinsic reward less force_cost a^2 and less force_change_cost
-    # (a - a_prev)^2, a the force level applied (a fraction of the force limit), a_prev the
-    # previous step's (0 at a trial's start): without them nothing in eq. 6's reward tells
-    # a force that balances from one that balances by switching between the limits every
-    # step (docs/ablations.md). 0: the paper's reward
-    force_cost: float = 0.0
-    force_change_cost: float = 0.0
-    # ... and less rate_cost theta_dot'^2 (rad/s, as the robot reads it at the state
-    # reached): a chattering controller keeps theta inside the band with theta_dot
-    # swinging at every step; the cost makes that visible to the evaluation
+    # the extrinsic reward less rate_cost theta_dot'^2 (rad/s, as the robot reads it at the
+    # state reached; 0: the paper's reward). Eq. 6's band reward cannot tell a force that
+    # balances from one that balances by switching between the limits every step, which
+    # keeps theta inside the band with theta_dot swinging; the cost makes that visible to
+    # the evaluation ELM (docs/ablations.md)
     rate_cost: float = 0.0
     # a fall is valued fall_scale times eq. 2's -1/(1 - gamma) (see observe)
     fall_scale: float = 2.0
@@ -166,7 +168,7 @@ class IMQELMConfig:
         "actor_trace_cap": (2, 0.0), "redraw_nets": (2, "both"),
         "stuck_max_len": (2, 1_000_000_000), "actor_bias_range": (2, 1.0),
         "solver": (2, "recursive"), "window": (2, 2048), "window_iters": (2, 1),
-        "actor_zero_bias": (2, True), "actor_clip": (2, 2.0),
+        "actor_zero_bias": (2, True),
     }
 
     @property
@@ -216,9 +218,8 @@ def validate(cfg: IMQELMConfig, prefix: str = "agent.") -> IMQELMConfig:
     check_choice(p + "bootstrap", cfg.bootstrap, ("mean", "max"))
     check_number(p + "f_scale", cfg.f_scale, 0.0, 1e6, lo_open=True)
     check_number(p + "fall_scale", cfg.fall_scale, 0.0, 1e3)
-    check_number(p + "force_cost", cfg.force_cost, 0.0, 1e3)
-    check_number(p + "force_change_cost", cfg.force_change_cost, 0.0, 1e3)
     check_number(p + "rate_cost", cfg.rate_cost, 0.0, 1e3)
+    check_number(p + "actor_clip", cfg.actor_clip, 0.0, 1e3, lo_open=True)
     check_number(p + "actor_step", cfg.actor_step, 0.0, 1e3)
     check_number(p + "actor_deadband", cfg.actor_deadband, 0.0, 10.0)
     check_bool(p + "learn", cfg.learn)

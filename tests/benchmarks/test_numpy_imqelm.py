@@ -53,6 +53,9 @@ CONFIGS = {
     "actor-deadband-rls": {"actor_deadband": 0.02, "critic": "rls"},
     "lstd-lambda": {"critic_lambda": 0.5},
     "lstd-lambda-no-mirror": {"critic_lambda": 0.9, "mirror": False},
+    # the robot-as-built preset's: a* clipped nearer the level set, the rate's cost
+    "clip-and-rate-cost": {"actor_clip": 0.3, "rate_cost": 0.5,
+                           "force_levels": tuple(round(0.025 * i, 3) for i in range(-10, 11))},
 }
 
 
@@ -230,10 +233,6 @@ def test_actor_obs_scale_is_the_action_elms_input():
     u_old = np.array([same.actor_features(o) @ same.a_beta for o in obs])
     assert np.max(np.abs(u_old - u_np)) > 0.1  # the scale matters on these states
     np.testing.assert_array_equal(ag.q_features(obs[0], 0.5), same.q_features(obs[0], 0.5))
-
-
-def test_actor_clip_is_imqelms():
-    assert N.ACTOR_CLIP == I.ACTOR_CLIP
 
 
 def test_a_stall_redraws_both_elms_as_imqelm():
