@@ -336,13 +336,23 @@ def evaluate_algo(t: Trained, cases, opts: dict, spec, progress: bool):
 
 #: the reference controller's name in robustness.json and the table
 LQR = "lqr"
+#: the same LQR with its force clipped to the learners' largest force level, where that is
+#: below the robot's limit: the reference with the learners' force authority
+LQR_CLIPPED = "lqr-clipped"
 
 
-def evaluate_lqr(cfg, cases, opts: dict, spec):
+def learner_force_range(cfg) -> float:
+    """The largest |force level| of ``cfg``'s learner (1: the whole range, or a learner
+    without levels)."""
+    levels = getattr(cfg.agent, "force_levels", None)
+    return float(max(abs(v) for v in levels)) if levels else 1.0
+
+
+def evaluate_lqr(cfg, cases, opts: dict, spec, clip: float = 1.0):
     """The reference LQR (``imqelm_jax.lqr``: designed on the nominal robot of ``cfg``,
-    force clipped to +-max_force) under every case, ``opts["lqr_trials"]`` trials on the
-    keys the learners' trials use. Returns (level gain, Outcome of NumPy arrays shaped
-    (1, cases, trials))."""
+    force clipped to +-max_force, or to ``clip`` of it) under every case,
+    ``opts["lqr_trials"]`` trials on the keys the learners' trials use. Returns (level
+    gain, Outcome of NumPy arrays shaped (1, cases, trials))."""
     import jax
     import jax.numpy as jnp
 
@@ -351,7 +361,11 @@ def evaluate_lqr(cfg, cases, opts: dict, spec):
 
     _, params = protocol.env_params(cfg)
     gain = lqr.level_gain(params)
-    fn = rb.make_evaluator(lqr.act, spec)
+    act = lqr.act
+    if clip < 1.0:
+        def act(g, obs):
+            return jnp.clip(lqr.act(g, obs), -clip, clip)
+    fn = rb.make_evaluator(act, spec)
     conds = rb.stack([c.condition for c in cases])
     keys = rb.trial_keys(opts["eval_seed"], opts["lqr_trials"])
     res = jax.device_get(fn(jnp.asarray(gain)[None], conds, keys, params))
@@ -472,6 +486,19 @@ def main(argv=None) -> int:
             "per_controller_balanced": np.asarray(res.success).sum(-1).tolist(),
             "per_controller_nonfinite": np.asarray(res.nonfinite).sum(-1).tolist(),
         }
+        clip = learner_force_range(first.cfg)
+        if clip < 1.0:
+            log(f"{LQR_CLIPPED}: the LQR with its force clipped to +-{clip:g} of the limit")
+            t1 = time.perf_counter()
+            _, res = evaluate_lqr(first.cfg, cases, opts, spec, clip=clip)
+            doc["algorithms"][LQR_CLIPPED] = {
+                **{k: v for k, v in doc["algorithms"][LQR].items() if k != "rows"},
+                "clip_level": clip,
+                "eval_s": time.perf_counter() - t1,
+                "rows": rb.summarize(res),
+                "per_controller_balanced": np.asarray(res.success).sum(-1).tolist(),
+                "per_controller_nonfinite": np.asarray(res.nonfinite).sum(-1).tolist(),
+            }
     doc["fractions"] = fractions(doc)
     if motor_model:  # the robot as built: a controller to deploy, judged by its targets
         doc["targets"] = targets(doc, LQR)

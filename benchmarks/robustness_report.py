@@ -46,6 +46,8 @@ def format_table(doc: dict) -> str:
     algos = list(doc["algorithms"])
     learners = {a: r for a, r in doc["algorithms"].items() if not r.get("reference")}
     ref = [f"{a}: the hand-designed reference, {r['n_trials']} trials per condition"
+           + (f", force clipped to +-{r['clip_level']:g} of the limit"
+              if r.get("clip_level") else "")
            for a, r in doc["algorithms"].items() if r.get("reference")]
     head = (f"Robustness on {doc['env']}: fraction of trials that balance {doc['spec']['steps']}"
             f" steps, 95 % CI (bootstrap over controllers and trials: every controller runs "

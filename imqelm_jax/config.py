@@ -223,27 +223,31 @@ def _grad_ac() -> Config:
 def _realistic() -> Config:
     """The paper's learner on the robot as it is built: env ``nxtway``
     (:func:`envs.twip.realistic_params`: voltage-driven motors with back-EMF, the NXT's
-    sensors, starts within +-0.15 rad), the closed-form IM-Q-ELM with one change measured
-    for it (docs/ablations.md): 21 force levels over +-25 % of the battery-limited force
-    (+-4.7 N) instead of bang-bang at the limit (19 N), which no controller survives with
-    these sensors (a bang-bang LQR sign: 0 of 256 trials); and the ELMs of a trial that
-    reached 1000 steps kept, so that a stall restores them once before a fresh draw
-    (``keep_after``: on this robot the runs that failed lost such draws to two short
-    trials; 256 seeds: 98.4 % against 94.1 %, docs/results.md); and, once a trial has
-    lasted 1000 steps, neither exploration noise nor update until it ends
-    (``commit_after``: 256 seeds: 100 % after a median of 19.5 falls against 98.4 % after
-    28.5, frozen nominal 94.1 % against 90.9 %; docs/results.md). No deadband on F: the
-    paper preset's 0.1 is four of this preset's levels wide, and cost falls here (256 seeds:
-    median 22 against 19.5); and the noise floor it was measured with, 0.1 (the paper
-    preset's 0.3 is more than this preset's force range); and the one-step LSTD and the
-    stall window of 200 it was measured with (the paper preset's LSTD(lambda) 0.5 and
-    window of 800 were worse here: 256 seeds, 98.0 %
-    after a median of 21 falls, mean 35.6, against 99.6 % after 19, mean 27.3)."""
+    sensors, starts within +-0.15 rad), the closed-form IM-Q-ELM with the changes measured
+    for it (docs/ablations.md, "The robot as built"):
+
+    * 21 force levels over +-25 % of the battery-limited force (+-4.7 N) instead of
+      bang-bang at the limit (19 N), which no controller survives with these sensors (a
+      bang-bang LQR sign: 0 of 256 trials);
+    * the action ELM's target a* clipped to +-0.45 (``actor_clip``; the paper preset's 2
+      is eight of these levels' widths beyond the last): the fitted u(s) then crosses the
+      level set over a wider band of states, and the controller stops switching between
+      the limits at every step (256 seeds: RMS theta_dot 0.862 -> 0.187 rad/s, RMS force
+      change 7.01 -> 1.01 N a step, median falls 19 -> 42);
+    * the reward less 0.5 theta_dot'^2 (``rate_cost``): with the clip alone 98.4 % of runs
+      succeed after a median of 54.5 falls, with it 99.6 % after 42;
+    * the ELMs of a trial that reached 1000 steps kept, so that a stall restores them once
+      before a fresh draw (``keep_after``), and once a trial has lasted 1000 steps neither
+      exploration noise nor update until it ends (``commit_after``);
+    * no deadband on F (the paper preset's 0.1 is four of these levels wide), the noise
+      floor 0.1 (the paper preset's 0.3 is more than this force range), the one-step
+      LSTD and the stall window of 200 (LSTD(lambda) 0.5 and 800 were worse here)."""
     levels = tuple(round(0.025 * i, 3) for i in range(-10, 11))
     return Config(algo="im-q-elm", env="nxtway",
                   agent=IMQELMConfig(force_levels=levels, keep_after=1000,
                                      commit_after=1000, actor_deadband=0.0, min_noise=0.1,
-                                     critic_lambda=0.0, stuck_diff=200),
+                                     critic_lambda=0.0, stuck_diff=200, actor_clip=0.45,
+                                     rate_cost=0.5),
                   protocol=_TESTED)
 
 

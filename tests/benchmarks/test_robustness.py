@@ -200,3 +200,25 @@ def test_targets_name_each_condition_and_the_chatter_against_the_lqr():
     assert "Deployment targets" in table and "im-q-elm: 2 of 4 targets met" in table
     ok = _target_doc(nominal=1.0, r_minus=0.96, thd=0.2, ref_thd=0.1)
     assert all(t["met"] for t in robustness.targets(ok))
+
+
+def test_the_clipped_lqr_has_the_learners_force_authority():
+    """On the robot as built the learner's levels end at 0.25 of the force limit: the
+    reference LQR is also evaluated with its force clipped there, and with that clip it
+    balances no more often than with the whole range."""
+    import numpy as np
+
+    from imqelm_jax import config as C
+    from imqelm_jax import robustness as rb
+
+    cfg = C.preset("realistic")
+    assert robustness.learner_force_range(cfg) == 0.25
+    assert robustness.learner_force_range(C.preset("paper")) == 1.0
+    cases = [rb.Case("nominal", 0.0, rb.Condition()), rb.Case("R", -0.3, rb.Condition(R=0.7))]
+    opts = {"eval_seed": 1, "lqr_trials": 8}
+    spec = rb.Spec(steps=300, push_interval=300)
+    _, full = robustness.evaluate_lqr(cfg, cases, opts, spec)
+    _, clipped = robustness.evaluate_lqr(cfg, cases, opts, spec, clip=0.25)
+    assert np.asarray(full.success).all()
+    assert (np.asarray(clipped.success) <= np.asarray(full.success)).all()
+    assert not np.asarray(clipped.success).all()  # a start the clipped force cannot catch
