@@ -251,6 +251,30 @@ def _realistic() -> Config:
                   protocol=_TESTED)
 
 
+#: the tolerance corners of the robot as built that a controller with the realistic
+#: preset's +-4.7 N could not catch from the widest starts (docs/robustness.md): the
+#: robot itself, then the body mass +30 %, the axle-to-CoM distance -30 %, the wheel
+#: radius -30 %, the friction +30 % (m, L, R, friction factors)
+NXTWAY_ACCEPTANCE_ROBOTS = (1.0, 1.0, 1.0, 1.0, 1.3, 1.0, 1.0, 1.0, 1.0, 0.7, 1.0, 1.0,
+                            1.0, 1.0, 0.7, 1.0, 1.0, 1.0, 1.0, 1.3)
+
+
+def _realistic_robust() -> Config:
+    """The realistic preset's learner accepted as a controller only after, frozen, it
+    balances a 15000-step test trial on the robot and on each of four robots at the
+    tolerances (:data:`NXTWAY_ACCEPTANCE_ROBOTS`, ``test_trials`` 5, in the frozen
+    program), with the force range it needs there: 41 levels over +-50 % of the
+    battery-limited force (+-9.5 N; with +-4.7 N even the LQR cannot catch the widest
+    starts on those robots) and the target clipped at +-0.5. Its accepted controllers meet
+    most of the robot's deployment targets; fewer runs reach one within 200 falls
+    (docs/results.md)."""
+    base = _realistic()
+    levels = tuple(round(0.025 * i, 3) for i in range(-20, 21))
+    return replace(base, agent=replace(base.agent, force_levels=levels, actor_clip=0.5),
+                   protocol=ProtocolConfig(test_trials=5, test_robots=NXTWAY_ACCEPTANCE_ROBOTS,
+                                           test_program="frozen"))
+
+
 #: §4.1's protocol with one frozen test trial after the training trial that succeeds
 #: (``test_trials``): a success is a controller that balances a trial it did not learn in
 _TESTED = ProtocolConfig(test_trials=1)
@@ -299,6 +323,7 @@ PRESETS: dict[str, Any] = {
     "paper": _paper,
     "grad-ac": _grad_ac,
     "realistic": _realistic,
+    "realistic-robust": _realistic_robust,
     "robust": _robust,
 }
 
@@ -306,8 +331,9 @@ PRESETS: dict[str, Any] = {
 def preset(name: str) -> Config:
     """The named preset (``paper``: the headline, the closed-form IM-Q-ELM; ``grad-ac``:
     the gradient actor-critic reading;
-    ``realistic``: the paper's learner on the realistic robot ``nxtway``; ``robust``: the
-    paper's learner with an acceptance test at the robot's tolerances)."""
+    ``realistic``: the paper's learner on the realistic robot ``nxtway``;
+    ``realistic-robust``: that with an acceptance test at the built robot's tolerances;
+    ``robust``: the paper's learner with an acceptance test at the robot's tolerances)."""
     check_choice("preset", name, tuple(PRESETS))
     return PRESETS[name]()
 
