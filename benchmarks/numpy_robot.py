@@ -77,6 +77,10 @@ class Params:
     theta_offset: float = 0.0
     encoder_res: float = 0.0
     speed_res: float = 0.0
+    # the motors as the driver sees them (envs.twip.applied_force; robustness conditions)
+    force_gain: float = 1.0
+    supply: float = 1.0
+    back_emf: float = 0.0
 
 
 # ------------------------------------------------------------------------------ the robot
@@ -126,7 +130,8 @@ def integrate(y: np.ndarray, u: np.ndarray, p: Params) -> np.ndarray:
 def env_step(y: np.ndarray, force: float, p: Params):
     """Applies the driving force (clipped) for one dt. Returns ``(y, r_ex, done, nonfinite)``;
     a non-finite result keeps the previous state and ends the trial (as envs/base.py)."""
-    force = min(max(force, -p.max_force), p.max_force)
+    limit = p.max_force * p.supply  # envs.twip.applied_force
+    force = min(max(force, -limit), limit) * p.force_gain
     tau = force * p.R / 2
     with np.errstate(over="ignore", invalid="ignore"):  # a blow-up is handled below
         y1 = integrate(y, np.array([tau, tau]), p)

@@ -402,11 +402,13 @@ def integrate(y: np.ndarray, u: np.ndarray, env: dict) -> np.ndarray:
 
 
 def step(y: np.ndarray, force: float, env: dict):
-    """Applies driving force ``force`` (N, clipped to +-max_force; equal wheel torques
+    """Applies driving force ``force`` (N, clipped to +-max_force times the battery's
+    ``supply``, times ``force_gain``, as ``envs.twip.applied_force``; equal wheel torques
     F R / 2) for one step. Returns ``(y_next, reward, done)`` like ``envs.twip.step``:
     a non-finite result keeps ``y`` and ends the trial; reward 0 when
     |theta| < reward_band else -1; done when |theta| > theta_threshold or |x| > x_threshold."""
-    f = np.clip(_F32(force), _F32(-env["max_force"]), _F32(env["max_force"]))
+    limit = _F32(env["max_force"]) * _F32(env.get("supply", 1.0))
+    f = np.clip(_F32(force), -limit, limit) * _F32(env.get("force_gain", 1.0))
     tau = _F32(f * float(env["R"]) / 2)
     y = np.asarray(y, _F32)
     y1 = integrate(y, np.asarray([tau, tau], _F32), env)

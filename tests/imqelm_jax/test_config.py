@@ -105,9 +105,12 @@ def test_realistic_preset_is_the_paper_learner_on_the_built_robot():
     # ... and the one-step LSTD and the stall window of 200 it was measured with
     assert real.agent.critic_lambda == 0.0 and paper.agent.critic_lambda == 0.5
     assert real.agent.stuck_diff == 200 and paper.agent.stuck_diff == 800
+    # ... and the action ELM's target clipped near its levels, the rate's cost in the reward
+    assert real.agent.actor_clip == 0.45 and paper.agent.actor_clip == 2.0
+    assert real.agent.rate_cost == 0.5 and paper.agent.rate_cost == 0.0
     assert replace(real.agent, force_levels=paper.agent.force_levels, keep_after=0,
                    commit_after=5000, actor_deadband=0.1, min_noise=0.3, critic_lambda=0.5,
-                   stuck_diff=800) == paper.agent
+                   stuck_diff=800, actor_clip=2.0, rate_cost=0.0) == paper.agent
     # its ablation and its control keep the robot, the action set and the re-draw rule
     for algo in ("q-elm", "random-search"):
         cfg = C.for_algo(real, algo)
@@ -241,3 +244,16 @@ def test_an_older_schemas_config_with_a_removed_field_in_use_is_refused(section,
     # today's schema has no such field at all
     with pytest.raises(C.ConfigError, match="unknown"):
         C.from_dict({**old, "schema": 2})
+
+
+def test_realistic_robust_preset_is_the_realistic_learner_with_force_and_a_test():
+    rr = C.validate(C.preset("realistic-robust"))
+    real = C.preset("realistic")
+    assert rr.env == "nxtway" and rr.algo == "im-q-elm"
+    levels = rr.agent.force_levels
+    assert len(levels) == 41 and max(levels) == 0.5 and min(levels) == -0.5
+    assert replace(rr.agent, force_levels=real.agent.force_levels,
+                   actor_clip=real.agent.actor_clip) == real.agent
+    assert rr.protocol.test_trials == 5 and rr.protocol.test_program == "frozen"
+    robots = [rr.protocol.test_robots[i:i + 4] for i in range(0, 20, 4)]
+    assert robots[0] == (1.0, 1.0, 1.0, 1.0) and len(robots) == 5

@@ -112,7 +112,8 @@ def test_c_equals_twin(unit, doc):
     ctl = nc.from_dict(doc)
     u = np.asarray([ctl.actor_level(o) for o in c_obs])
     gap = np.sort(np.abs(u[:, None] - ctl.force_levels[None, :]), axis=1)
-    ok = gap[:, 1] - gap[:, 0] > 1e-4
+    # a tie: u within float32 rounding (C's tanhf against NumPy's float64) of a midpoint
+    ok = gap[:, 1] - gap[:, 0] > 1e-5
     assert ok.sum() >= STEPS - STEPS // 200
     py_force = np.asarray([ctl.force(o) for o in c_obs], np.float32)
     np.testing.assert_array_equal(c_force[ok], py_force[ok])
