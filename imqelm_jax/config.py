@@ -265,12 +265,16 @@ def _realistic_robust() -> Config:
     tolerances (:data:`NXTWAY_ACCEPTANCE_ROBOTS`, ``test_trials`` 5, in the frozen
     program), with the force range it needs there: 41 levels over +-50 % of the
     battery-limited force (+-9.5 N; with +-4.7 N even the LQR cannot catch the widest
-    starts on those robots) and the target clipped at +-0.5. Its accepted controllers meet
-    most of the robot's deployment targets; fewer runs reach one within 200 falls
+    starts on those robots) and the target clipped at +-0.5; with that range, a noise
+    floor of 0.25 and the action ELM's initial weights in U[-0.5, 0.5] (a first draw that
+    pushes at +-9.5 N falls before it learns: 256 seeds, 37.1 % of runs accepted with the
+    realistic preset's 0.1 and 1, 55.9 % with these). Its accepted controllers meet most
+    of the robot's deployment targets; fewer runs reach one within 200 falls
     (docs/results.md)."""
     base = _realistic()
     levels = tuple(round(0.025 * i, 3) for i in range(-20, 21))
-    return replace(base, agent=replace(base.agent, force_levels=levels, actor_clip=0.5),
+    return replace(base, agent=replace(base.agent, force_levels=levels, actor_clip=0.5,
+                                       min_noise=0.25, actor_init=0.5),
                    protocol=ProtocolConfig(test_trials=5, test_robots=NXTWAY_ACCEPTANCE_ROBOTS,
                                            test_program="frozen"))
 

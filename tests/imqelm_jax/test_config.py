@@ -252,8 +252,9 @@ def test_realistic_robust_preset_is_the_realistic_learner_with_force_and_a_test(
     assert rr.env == "nxtway" and rr.algo == "im-q-elm"
     levels = rr.agent.force_levels
     assert len(levels) == 41 and max(levels) == 0.5 and min(levels) == -0.5
-    assert replace(rr.agent, force_levels=real.agent.force_levels,
-                   actor_clip=real.agent.actor_clip) == real.agent
+    assert (rr.agent.actor_clip, rr.agent.min_noise, rr.agent.actor_init) == (0.5, 0.25, 0.5)
+    assert replace(rr.agent, force_levels=real.agent.force_levels, min_noise=0.1,
+                   actor_clip=real.agent.actor_clip, actor_init=1.0) == real.agent
     assert rr.protocol.test_trials == 5 and rr.protocol.test_program == "frozen"
     robots = [rr.protocol.test_robots[i:i + 4] for i in range(0, 20, 4)]
     assert robots[0] == (1.0, 1.0, 1.0, 1.0) and len(robots) == 5
