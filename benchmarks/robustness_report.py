@@ -218,7 +218,8 @@ def make_figure(doc: dict, out: Path) -> list[str]:
                 y = np.array([r["rows"][k]["fraction"] for k in ks])[order]
                 lo = np.array([_ci(r["rows"][k])[0] for k in ks])[order]
                 hi = np.array([_ci(r["rows"][k])[1] for k in ks])[order]
-                c = "k" if r.get("reference") else _color(a, j)
+                c = (("0.55" if r.get("clip_level") else "k") if r.get("reference")
+                     else _color(a, j))
                 what = (f"reference, {r['n_trials']} trials" if r.get("reference") else
                         f"{r['n_evaluated']} controllers")
                 ax.fill_between(xs[order], lo, hi, color=c, alpha=0.15, lw=0)
