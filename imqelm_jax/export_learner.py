@@ -1,0 +1,234 @@
+"""The paper's learner as a C99 unit: ``learner.h`` and ``learner.c`` generated for one
+:class:`~imqelm_jax.imqelm_config.IMQELMConfig`, the recursive closed-form IM-Q-ELM of
+:mod:`imqelm_jax.imqelm` for one unbatched run, in float32, with no allocation.
+
+The config is baked in (``#define``\\ s and ``static const`` arrays); the state is one
+fixed-size struct: both ELMs' hidden weights and thresholds, their output weights, the
+LSTD solve's A^-1 and b (eqs. 4, 5), the action ELM's RLS inverse, the eligibility traces
+(``critic_lambda`` > 0), the trial counters, the noise's std, the stall history and the
+kept copy (``keep_after`` > 0). The caller passes every random number: the hidden draw
+(:func:`hidden_draw` lays one out) and a uniform per action, so that a run of the unit can
+be compared step by step with the JAX learner fed the same numbers
+(``tests/imqelm_jax/test_export_learner.py``).
+
+Entry points (``S`` the state struct ``imqelm_learner_state``):
+
+* ``imqelm_learner_init(S*, const float *draw)``: the ELMs from a hidden draw, output
+  weights at their priors (``imqelm.init``);
+* ``imqelm_learner_act(S*, const float obs[4], float uniform) -> int``: the level index
+  (``imqelm.act``; the noise from the uniform through :c:func:`imqelm_ndtri`);
+* ``imqelm_learner_observe(S*, obs, action, r_ex, next_obs, terminal)``: steps 4-7 of the
+  paper (``imqelm.observe``: V, H of eq. 1, R of eq. 6, the LSTD(lambda) solve of eqs. 4,
+  5, 7, the action ELM's RLS fit to eq. 8's a*, the mirrored transition, the finite check,
+  ``commit_after`` and ``keep_after``);
+* ``imqelm_learner_end_trial(S*)``, ``imqelm_learner_needs_redraw(S*)`` and
+  ``imqelm_learner_redraw(S*, const float *draw)`` (``imqelm.end_trial``,
+  ``needs_redraw``, ``redraw``);
+* ``imqelm_learner_state_size()`` and ``imqelm_learner_observe_flops()``: the RAM the
+  state takes and the floating-point operations one observe step does.
+
+    from imqelm_jax import config, export_learner
+    export_learner.write(config.preset("paper").agent, "out/")  # out/learner.{h,c}
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from imqelm_jax import learner_c
+from imqelm_jax.imqelm_config import OBS_SIZE, IMQELMConfig, validate
+
+#: the action ELM's hidden thresholds' range (``imqelm.ACTOR_BIAS_RANGE``; restated so that
+#: the generator imports no JAX)
+ACTOR_BIAS_RANGE = 1.0
+
+_C_ACT = {
+    "bipolar_sigmoid": "tanhf(0.5f * z)",
+    "tanh": "tanhf(z)",
+    "sigmoid": "1.0f / (1.0f + expf(-z))",
+    "relu": "z > 0.0f ? z : 0.0f",
+}
+
+
+def _f(v) -> str:
+    """A float32 literal that reads back as ``np.float32(v)``."""
+    return f"{float(np.float32(v)):.9e}f"
+
+
+def _arr(name: str, values) -> str:
+    vals = np.asarray(values, np.float32).ravel()
+    return f"static const float {name}[{vals.size}] = {{{', '.join(_f(v) for v in vals)}}};"
+
+
+def draw_size(cfg: IMQELMConfig) -> int:
+    """The floats of one hidden draw: w_q (5, n), b_q (n,), w_a (4, n), b_a (n,),
+    beta_a (n + 1,), each row-major, in that order."""
+    n = cfg.n_hidden
+    return (OBS_SIZE + 1) * n + n + OBS_SIZE * n + n + n + 1
+
+
+def hidden_draw(w_q, b_q, w_a, b_a, beta_a) -> np.ndarray:
+    """One hidden draw in the unit's layout (:func:`draw_size`), float32."""
+    parts = (w_q, b_q, w_a, b_a, beta_a)
+    return np.concatenate([np.asarray(a, np.float32).ravel() for a in parts])
+
+
+def observe_flops(cfg: IMQELMConfig) -> int:
+    """Floating-point operations of one learned observe step, counted as the unit does
+    them (a multiply-add two; an activation, erf, tanh or division one each): the features
+    of both ELMs at s and s', abar by erf, the LSTD update of the (2k, 2k) A^-1 and its
+    fixed point, the action ELM's RLS update; twice with ``mirror``."""
+    n, k = cfg.n_hidden, cfg.n_hidden + 1
+    k2, nl = 2 * k, len(cfg.force_levels)
+    actor = 2 * OBS_SIZE * n + 4 * n + 2 * k  # scale, features, output
+    q = 2 * (OBS_SIZE + 1) * n + 4 * n
+    abar = 0 if cfg.actor_noise == 0 else 6 * (nl - 1) + 2
+    lstd = (k2 * k2  # / forgetting
+            + 2 * k2 * k2 * 2  # iu, vi
+            + 2 * k2 + 2 * k2 * k2  # denominator, the rank-one update
+            + 3 * k2 + 2 * k2 * k2 + 3 * k2)  # b, the fixed point, kappa
+    trace = 2 * k2 if cfg.critic_lambda else 0
+    rls = k * k + 2 * k * k + 2 * k + k + 2 * k * k + 2 * k * k + 4 * k
+    one = (2 * actor + 2 * abar + 2 * q + 3 * k2 + 2 * k + 12 + lstd + trace
+           + actor + 2 * k + 6 + rls)
+    total = one * (2 if cfg.mirror else 1)
+    return total + 4 * (2 * k2 + k2 * k2 + 2 * k + k * k)  # the finite check's sums
+
+
+def _check(cfg: IMQELMConfig) -> None:
+    validate(cfg)
+    if cfg.critic != "lstd":
+        raise NotImplementedError("the C learner implements critic 'lstd' only")
+    if cfg.bootstrap not in ("mean", "max"):
+        raise NotImplementedError(cfg.bootstrap)
+
+
+def _defines(cfg: IMQELMConfig) -> list[str]:
+    n = cfg.n_hidden
+    gl = cfg.gamma * cfg.critic_lambda
+    v_fall = cfg.fall_scale * (-1.0 / (1.0 - cfg.gamma))
+    lv = np.sort(np.asarray(cfg.force_levels, np.float32))
+    traced = bool(cfg.critic_lambda)
+    return [
+        f"#define IMQELM_N {n}",
+        f"#define IMQELM_K {n + 1}",
+        f"#define IMQELM_K2 {2 * (n + 1)}",
+        f"#define IMQELM_N_LEVELS {len(cfg.force_levels)}",
+        f"#define IMQELM_HISTORY {cfg.stuck_history}",
+        f"#define IMQELM_DRAW_SIZE {draw_size(cfg)}",
+        f"#define IMQELM_TRACED {int(traced)}",
+        f"#define IMQELM_KEEP_AFTER {cfg.keep_after}",
+        f"#define IMQELM_COMMIT_AFTER {cfg.commit_after}",
+        f"#define IMQELM_MIRROR {int(cfg.mirror)}",
+        f"#define IMQELM_LEARN {int(cfg.learn)}",
+        f"#define IMQELM_REINIT {int(cfg.reinit_when_stuck)}",
+        f"#define IMQELM_STUCK_DIFF {cfg.stuck_diff}",
+        f"#define IMQELM_BOOT_MAX {int(cfg.bootstrap == 'max')}",
+        f"#define IMQELM_GREEDY {int(cfg.actor_target == 'greedy')}",
+        f"#define IMQELM_HAS_NOISE {int(cfg.actor_noise != 0)}",
+        f"#define IMQELM_GAMMA {_f(cfg.gamma)}",
+        f"#define IMQELM_KAPPA {_f(cfg.kappa)}",
+        f"#define IMQELM_XI {_f(cfg.effective_xi)}",
+        f"#define IMQELM_ETA {_f(cfg.eta)}",
+        f"#define IMQELM_HALF_LAM {_f(0.5 * cfg.lam)}",
+        f"#define IMQELM_GAMMA_LAMBDA {_f(gl)}",
+        f"#define IMQELM_V_FALL {_f(v_fall)}",
+        f"#define IMQELM_GAMMA_V_FALL {_f(cfg.gamma * v_fall)}",
+        f"#define IMQELM_F_SCALE {_f(cfg.f_scale)}",
+        f"#define IMQELM_GAIN {_f(cfg.action_input_gain)}",
+        f"#define IMQELM_RIDGE {_f(cfg.ridge)}",
+        f"#define IMQELM_C_FORGET {_f(cfg.critic_forgetting)}",
+        f"#define IMQELM_A_FORGET {_f(cfg.actor_forgetting)}",
+        f"#define IMQELM_ACTOR_STEP {_f(cfg.actor_step)}",
+        f"#define IMQELM_ACTOR_CLIP {_f(cfg.actor_clip)}",
+        f"#define IMQELM_DEADBAND {_f(cfg.actor_deadband)}",
+        f"#define IMQELM_RATE_COST {_f(cfg.rate_cost)}",
+        f"#define IMQELM_ACTOR_NOISE {_f(cfg.actor_noise)}",
+        f"#define IMQELM_NOISE_DECAY {_f(cfg.noise_decay)}",
+        f"#define IMQELM_MIN_NOISE {_f(cfg.min_noise)}",
+        f"#define IMQELM_LV_MAX {_f(lv[-1])}",
+        _arr("IMQELM_LEVELS", cfg.force_levels),
+        _arr("IMQELM_OBS_SCALE", cfg.obs_scale),
+        _arr("IMQELM_ACTOR_SCALE", cfg.actor_obs_scale or cfg.obs_scale),
+        # mean_level's sum over the sorted levels' midpoints (imqelm.mean_level)
+        _arr("IMQELM_MIDS", 0.5 * (lv[1:] + lv[:-1])),
+        _arr("IMQELM_GAPS", lv[1:] - lv[:-1]),
+    ]
+
+
+_HEADER = """\
+/* IM-Q-ELM's learner (imqelm_jax.imqelm), one run, float32, no allocation.
+ * Generated by imqelm_jax.export_learner for one config (docs/export.md). C99; -lm. */
+#ifndef IMQELM_LEARNER_H
+#define IMQELM_LEARNER_H
+
+#include <stddef.h>
+#include <stdint.h>
+
+@DEFINES@
+
+/* what a re-draw replaces and keep_after keeps: both ELMs, hidden and output */
+typedef struct {
+    float w_q[5 * IMQELM_N];     /* evaluation ELM's hidden weights, (5, n) row-major */
+    float b_q[IMQELM_N];         /* and thresholds */
+    float q_vec[IMQELM_K2];      /* output weights: V's column, then F's */
+    float lstd_b[IMQELM_K2];     /* LSTD's b */
+    float lstd_p[IMQELM_K2 * IMQELM_K2]; /* LSTD's A^-1 */
+    float w_a[4 * IMQELM_N];     /* action ELM's hidden weights, (4, n) */
+    float b_a[IMQELM_N];
+    float beta_a[IMQELM_K];      /* action ELM's output weights */
+    float p_a[IMQELM_K * IMQELM_K]; /* its RLS inverse */
+} imqelm_nets;
+
+typedef struct {
+    imqelm_nets nets;
+@TRACE@    float sigma;                 /* the exploration noise's std now */
+    int32_t trial_t, t;          /* steps of the trial, of the run */
+    int32_t lengths[IMQELM_HISTORY]; /* latest trials' lengths, oldest first */
+@KEPT@} imqelm_learner_state;
+
+/* the inverse normal CDF (Acklam's rational approximation, float32) */
+float imqelm_ndtri(float p);
+void imqelm_learner_init(imqelm_learner_state *s, const float *draw);
+int imqelm_learner_act(const imqelm_learner_state *s, const float obs[4], float uniform);
+void imqelm_learner_observe(imqelm_learner_state *s, const float obs[4], int action,
+                            float r_ex, const float next_obs[4], int terminal);
+void imqelm_learner_end_trial(imqelm_learner_state *s);
+int imqelm_learner_needs_redraw(const imqelm_learner_state *s);
+void imqelm_learner_redraw(imqelm_learner_state *s, const float *draw);
+size_t imqelm_learner_state_size(void);
+long imqelm_learner_observe_flops(void);
+
+#endif /* IMQELM_LEARNER_H */
+"""
+
+_TRACE = "    float trace[2 * IMQELM_K2];  /* LSTD(lambda)'s traces: transition, mirror */\n"
+_KEPT = ("    imqelm_nets kept;            /* both ELMs as a trial of keep_after steps had them */\n"
+         "    int32_t has_kept;\n")
+
+
+def header(cfg: IMQELMConfig) -> str:
+    """``learner.h`` for ``cfg``."""
+    _check(cfg)
+    return (_HEADER.replace("@DEFINES@", "\n".join(_defines(cfg)))
+            .replace("@TRACE@", _TRACE if cfg.critic_lambda else "")
+            .replace("@KEPT@", _KEPT if cfg.keep_after else ""))
+
+
+def source(cfg: IMQELMConfig) -> str:
+    """``learner.c`` for ``cfg``."""
+    _check(cfg)
+    return (learner_c.SOURCE.replace("@ACTIVATION@", _C_ACT[cfg.activation])
+            .replace("@FLOPS@", str(observe_flops(cfg))))
+
+
+def write(cfg: IMQELMConfig, folder) -> tuple[Path, Path]:
+    """Writes ``learner.h`` and ``learner.c`` for ``cfg`` into ``folder``."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    h, c = folder / "learner.h", folder / "learner.c"
+    h.write_text(header(cfg))
+    c.write_text(source(cfg))
+    return h, c
