@@ -33,6 +33,10 @@ Entry points (``S`` the state struct ``imqelm_learner_state``):
 
 from __future__ import annotations
 
+import argparse
+import ctypes
+import shutil
+import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -205,7 +209,7 @@ long imqelm_learner_observe_flops(void);
 """
 
 _TRACE = "    float trace[2 * IMQELM_K2];  /* LSTD(lambda)'s traces: transition, mirror */\n"
-_KEPT = ("    imqelm_nets kept;            /* both ELMs as a trial of keep_after steps had them */\n"
+_KEPT = ("    imqelm_nets kept;  /* both ELMs as keep_after steps of a trial left them */\n"
          "    int32_t has_kept;\n")
 
 
@@ -232,3 +236,125 @@ def write(cfg: IMQELMConfig, folder) -> tuple[Path, Path]:
     h.write_text(header(cfg))
     c.write_text(source(cfg))
     return h, c
+
+
+# ------------------------------------------------------------------ the unit, through ctypes
+
+#: as the NXT unit's (``nxt_flight.CFLAGS``), and no fused multiply-add: the unit rounds
+#: each product, so that its error from JAX's stays at float32 rounding
+CFLAGS = ("-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-ffp-contract=off")
+
+
+def nets_layout(cfg: IMQELMConfig) -> dict[str, tuple[int, tuple[int, ...]]]:
+    """Each ``imqelm_nets`` field's offset (in floats) and shape, in the struct's order."""
+    n, k = cfg.n_hidden, cfg.n_hidden + 1
+    shapes = {"w_q": (OBS_SIZE + 1, n), "b_q": (n,), "q_vec": (2 * k,), "lstd_b": (2 * k,),
+              "lstd_p": (2 * k, 2 * k), "w_a": (OBS_SIZE, n), "b_a": (n,), "beta_a": (k,),
+              "p_a": (k, k)}
+    out, off = {}, 0
+    for name, shape in shapes.items():
+        out[name] = (off, shape)
+        off += int(np.prod(shape))
+    return out
+
+
+def build(cfg: IMQELMConfig, folder) -> Path:
+    """``learner.{h,c}`` for ``cfg`` written into ``folder`` and compiled there (with
+    :data:`CFLAGS`) to ``liblearner.so``."""
+    folder = Path(folder)
+    _, src = write(cfg, folder)
+    cc = next((c for c in ("cc", "gcc", "clang") if shutil.which(c)), None)
+    if cc is None:
+        raise RuntimeError("no C compiler (cc, gcc, clang) found")
+    lib = folder / "liblearner.so"
+    cmd = [cc, *CFLAGS, "-fPIC", "-shared", f"-I{folder}", str(src), "-o", str(lib), "-lm"]
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    if r.returncode:
+        raise RuntimeError(f"{src}: does not compile:\n{r.stderr or r.stdout}")
+    return lib
+
+
+class Unit:
+    """The compiled unit for one config: its state in a buffer, its entry points."""
+
+    def __init__(self, cfg: IMQELMConfig, library):
+        self.cfg = cfg
+        self.lib = lib = ctypes.CDLL(str(library))
+        fp, vp = ctypes.POINTER(ctypes.c_float), ctypes.c_void_p
+        lib.imqelm_learner_state_size.restype = ctypes.c_size_t
+        lib.imqelm_learner_observe_flops.restype = ctypes.c_long
+        lib.imqelm_ndtri.restype = ctypes.c_float
+        lib.imqelm_ndtri.argtypes = [ctypes.c_float]
+        lib.imqelm_learner_init.argtypes = [vp, fp]
+        lib.imqelm_learner_redraw.argtypes = [vp, fp]
+        lib.imqelm_learner_act.argtypes = [vp, fp, ctypes.c_float]
+        lib.imqelm_learner_observe.argtypes = [vp, fp, ctypes.c_int, ctypes.c_float, fp,
+                                               ctypes.c_int]
+        lib.imqelm_learner_end_trial.argtypes = [vp]
+        lib.imqelm_learner_needs_redraw.argtypes = [vp]
+        self.state_size = lib.imqelm_learner_state_size()
+        self.flops = lib.imqelm_learner_observe_flops()
+        self._state = ctypes.create_string_buffer(self.state_size)
+        self._obs, self._next = (ctypes.c_float * 4)(), (ctypes.c_float * 4)()
+        self.layout = nets_layout(cfg)
+
+    @staticmethod
+    def _floats(a):
+        a = np.ascontiguousarray(a, np.float32)
+        return a, a.ctypes.data_as(ctypes.POINTER(ctypes.c_float))
+
+    def init(self, draw) -> None:
+        a, ptr = self._floats(draw)
+        self.lib.imqelm_learner_init(self._state, ptr)
+
+    def redraw(self, draw) -> None:
+        a, ptr = self._floats(draw)
+        self.lib.imqelm_learner_redraw(self._state, ptr)
+
+    def act(self, obs, uniform: float) -> int:
+        self._obs[:] = [float(v) for v in obs]
+        return self.lib.imqelm_learner_act(self._state, self._obs, float(uniform))
+
+    def observe(self, obs, action: int, r_ex: float, next_obs, terminal: bool) -> None:
+        self._obs[:] = [float(v) for v in obs]
+        self._next[:] = [float(v) for v in next_obs]
+        self.lib.imqelm_learner_observe(self._state, self._obs, int(action), float(r_ex),
+                                        self._next, int(bool(terminal)))
+
+    def end_trial(self) -> None:
+        self.lib.imqelm_learner_end_trial(self._state)
+
+    def needs_redraw(self) -> bool:
+        return bool(self.lib.imqelm_learner_needs_redraw(self._state))
+
+    def nets(self) -> dict[str, np.ndarray]:
+        """A copy of the state's ELMs, by :func:`nets_layout`'s names."""
+        raw = np.frombuffer(self._state.raw, np.float32)
+        return {name: raw[off:off + int(np.prod(shape))].reshape(shape).copy()
+                for name, (off, shape) in self.layout.items()}
+
+    def sigma(self) -> float:
+        off = sum(int(np.prod(s)) for _, s in self.layout.values())
+        if self.cfg.critic_lambda:
+            off += 4 * (self.cfg.n_hidden + 1)
+        return float(np.frombuffer(self._state.raw, np.float32)[off])
+
+
+def main(argv=None) -> None:
+    """Writes and compiles the unit for a preset's learner and prints its state's RAM and
+    one observe step's flops."""
+    from imqelm_jax import config
+
+    ap = argparse.ArgumentParser(prog="python -m imqelm_jax.export_learner",
+                                 description=main.__doc__)
+    ap.add_argument("out", help="folder for learner.h, learner.c, liblearner.so")
+    ap.add_argument("--preset", default="paper", choices=sorted(config.PRESETS))
+    args = ap.parse_args(argv)
+    cfg = config.preset(args.preset).agent
+    unit = Unit(cfg, build(cfg, args.out))
+    print(f"{args.preset}: n_hidden {cfg.n_hidden}, state {unit.state_size} bytes, "
+          f"{unit.flops} flops per observe step")
+
+
+if __name__ == "__main__":
+    main()
