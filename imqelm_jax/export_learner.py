@@ -193,7 +193,7 @@ typedef struct {
     int32_t lengths[IMQELM_HISTORY]; /* latest trials' lengths, oldest first */
 @KEPT@} imqelm_learner_state;
 
-/* the inverse normal CDF (Acklam's rational approximation, float32) */
+/* the inverse normal CDF (AS241 PPND7 and a Newton step in the tails, float32) */
 float imqelm_ndtri(float p);
 void imqelm_learner_init(imqelm_learner_state *s, const float *draw);
 int imqelm_learner_act(const imqelm_learner_state *s, const float obs[4], float uniform);

@@ -14,36 +14,36 @@ SOURCE = r"""/* IM-Q-ELM's learner (imqelm_jax.imqelm) for one run: see learner.
 #define K2 IMQELM_K2
 #define N IMQELM_N
 
-/* Acklam's rational approximation of the inverse normal CDF (relative error below
- * 1.2e-9 in exact arithmetic; in float32 a few ulp, as jax's float32 ndtri): a central
- * rational in p - 1/2 and two tails in sqrt(-2 log p). imqelm.act clips p to
- * [1e-6, 1 - 1e-6] first. */
+/* The inverse normal CDF: Wichura's AS241 PPND7 (Applied Statistics 37, 1988), the
+ * algorithm's single-precision form: a rational in (p - 1/2)^2 for |p - 1/2| <= 0.425
+ * (about 1e-7 relative; its coefficients are all of one sign, so float32 loses nothing to
+ * cancellation, where Acklam's central rational loses 1e-4 near its edge), two rationals
+ * in sqrt(-log(min(p, 1 - p))) beyond, there refined by one Newton step on erfcf (the
+ * tails' rationals alone are off by up to 2e-5 relative in float32). imqelm.act clips p
+ * to [1e-6, 1 - 1e-6] first. */
 float imqelm_ndtri(float p) {
-    static const float a[6] = {-3.969683028665376e+01f, 2.209460984245205e+02f,
-                               -2.759285104469687e+02f, 1.383577518672690e+02f,
-                               -3.066479806614716e+01f, 2.506628277459239e+00f};
-    static const float b[5] = {-5.447609879822406e+01f, 1.615858368580409e+02f,
-                               -1.556989798598866e+02f, 6.680131188771972e+01f,
-                               -1.328068155288572e+01f};
-    static const float c[6] = {-7.784894002430293e-03f, -3.223964580411365e-01f,
-                               -2.400758277161838e+00f, -2.549732539343734e+00f,
-                               4.374664141464968e+00f, 2.938163982698783e+00f};
-    static const float d[4] = {7.784695709041462e-03f, 3.224671290700398e-01f,
-                               2.445134137142996e+00f, 3.754408661907416e+00f};
-    const float p_low = 0.02425f;
-    float q, r;
-    if (p < p_low || p > 1.0f - p_low) {
-        /* a tail: the upper one by symmetry, 1 - p exact there (Sterbenz) */
-        float t = p < p_low ? p : 1.0f - p;
-        q = sqrtf(-2.0f * logf(t));
-        r = (((((c[0] * q + c[1]) * q + c[2]) * q + c[3]) * q + c[4]) * q + c[5])
-            / ((((d[0] * q + d[1]) * q + d[2]) * q + d[3]) * q + 1.0f);
-        return p < p_low ? r : -r;
+    float q = p - 0.5f, t = q < 0.0f ? p : 1.0f - p, r, x;
+    if (fabsf(q) <= 0.425f) {
+        r = 0.180625f - q * q;
+        return q * (((59.109374720f * r + 159.29113202f) * r + 50.434271938f) * r
+                    + 3.3871327179f)
+               / (((67.187563600f * r + 78.757757664f) * r + 17.895169469f) * r + 1.0f);
     }
-    q = p - 0.5f;
-    r = q * q;
-    return (((((a[0] * r + a[1]) * r + a[2]) * r + a[3]) * r + a[4]) * r + a[5]) * q
-           / (((((b[0] * r + b[1]) * r + b[2]) * r + b[3]) * r + b[4]) * r + 1.0f);
+    r = sqrtf(-logf(t));  /* 1 - p exact here (Sterbenz) */
+    if (r <= 5.0f) {
+        r -= 1.6f;
+        x = (((0.17020533848f * r + 1.3067284816f) * r + 2.7568153900f) * r + 1.4234372777f)
+            / ((0.12021132975f * r + 0.73700164250f) * r + 1.0f);
+    } else {
+        r -= 5.0f;
+        x = (((0.017337203997f * r + 0.42868294337f) * r + 3.0812263860f) * r
+             + 6.6579051150f)
+            / ((0.012258202635f * r + 0.24197894225f) * r + 1.0f);
+    }
+    /* x = -x(t) solves Phi(x) = t, the lower tail, where erfc is accurate */
+    x = -x;
+    x -= (0.5f * erfcf(-0.70710677f * x) - t) / (0.39894229f * expf(-0.5f * x * x));
+    return q < 0.0f ? x : -x;
 }
 
 static float activate(float z) { return @ACTIVATION@; }

@@ -1,0 +1,156 @@
+"""The learner as a C99 unit (``imqelm_jax.export_learner``) against ``imqelm_jax.imqelm``:
+compiled with the system compiler, fed the JAX learner's hidden draws, uniforms and
+transitions on the robot, it keeps the same output weights and picks the same actions
+step after step, falls and re-draws included."""
+
+import math
+import shutil
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from envs import twip
+from imqelm_jax import config
+from imqelm_jax import export_learner as E
+from imqelm_jax import imqelm as I
+
+pytestmark = pytest.mark.skipif(shutil.which("cc") is None and shutil.which("gcc") is None,
+                                reason="no C compiler")
+
+
+def _draw(q, actor) -> np.ndarray:
+    return E.hidden_draw(q.w, q.b, actor.w, actor.b, actor.beta[:, 0])
+
+
+@pytest.fixture(scope="module", params=["paper", "realistic"])
+def unit(request, tmp_path_factory):
+    cfg = config.preset(request.param).agent
+    return E.Unit(cfg, E.build(cfg, tmp_path_factory.mktemp(request.param)))
+
+
+def test_ndtri_matches_the_normal_quantile(unit):
+    import statistics
+
+    nd = statistics.NormalDist()
+    ps = np.concatenate([np.float32([1e-6, 1e-5, 0.001, 0.02425, 0.0243, 0.3]),
+                         np.linspace(0.01, 0.99, 97, dtype=np.float32),
+                         np.float32([0.7, 0.97575, 0.999, 1 - 1e-6])])
+    err = max(abs(unit.lib.imqelm_ndtri(float(p)) - nd.inv_cdf(float(p)))
+              / max(1.0, abs(nd.inv_cdf(float(p)))) for p in ps)
+    assert err < 1e-6, err
+
+
+def _run(cfg, unit, n_steps, seed):
+    """Both learners for ``n_steps`` on the twip robot driven by the JAX learner's
+    actions. Returns the per-step weights of each, (steps, 3k) ``[Q's, the action ELM's]``,
+    the transitions and falls (for :func:`_replay`), the action disagreements, the falls
+    and the re-draws."""
+    params = twip.default_params()
+    yes = jnp.asarray(True)
+
+    @jax.jit
+    def step(st, env, obs, u, key):
+        idx, level = I.act(st, obs, u, cfg)
+        nobs, env, r, done, _ = twip.step(key, env, level * params.max_force, params)
+        st, _, _ = I.observe(st, obs, idx, r, nobs, done, yes, cfg)
+        return st, env, idx, nobs, r, done
+
+    end = jax.jit(lambda s: I.end_trial(s, yes, cfg))
+    needs = jax.jit(lambda s: I.needs_redraw(s, cfg))
+    redraw = jax.jit(lambda s: I.redraw(s, cfg))
+    reset = jax.jit(lambda k: twip.reset(k, params))
+
+    key = jax.random.PRNGKey(seed)
+    st = I.init(key, cfg)
+    unit.init(_draw(st.q, st.actor))
+    uniforms = np.random.default_rng(seed).random(n_steps, dtype=np.float32)
+    obs, env = reset(jax.random.fold_in(key, 10_000))
+    c_w, j_w, trans, draws = [], [], [], {}
+    ties, falls = 0, 0
+    for t in range(n_steps):
+        o = np.asarray(obs)
+        c_idx = unit.act(o, uniforms[t])
+        st, env, idx, obs, r, done = step(st, env, obs, jnp.float32(uniforms[t]),
+                                          jax.random.fold_in(key, t))
+        idx, done = int(idx), bool(done)
+        if c_idx != idx:
+            # an output at a level's midpoint rounds either way: it must be one level off
+            assert abs(c_idx - idx) == 1, (t, c_idx, idx)
+            ties += 1
+        unit.observe(o, idx, float(r), np.asarray(obs), done)
+        trans.append((o, idx, float(r), np.asarray(obs), done))
+        nets = unit.nets()
+        c_w.append(np.concatenate([nets["q_vec"], nets["beta_a"]]))
+        j_w.append(np.concatenate([I.q_vector(st.q.beta), st.actor.beta[:, 0]]))
+        if done:
+            falls += 1
+            st = end(st)
+            unit.end_trial()
+            need = bool(needs(st))
+            assert unit.needs_redraw() == need, t
+            if need:
+                _, sub = jax.random.split(st.key)
+                draws[t] = I._draw(sub, cfg)  # what redraw draws from its key
+                st = redraw(st)
+                unit.redraw(_draw(*draws[t][:2]))
+            assert math.isclose(unit.sigma(), float(st.sigma), rel_tol=1e-6)
+            obs, env = reset(jax.random.fold_in(key, 20_000 + falls))
+    return np.asarray(c_w), np.asarray(j_w), (trans, draws), ties, falls
+
+
+def _replay(cfg, seed, trans, draws):
+    """The JAX learner in float64 on the same transitions, hidden draws and falls: the
+    weights exact arithmetic gives, per step (steps, 3k)."""
+    yes = jnp.asarray(True)
+    with jax.enable_x64(True):
+        f64 = lambda tree: jax.tree.map(  # noqa: E731
+            lambda a: jnp.asarray(a, jnp.float64) if a.dtype == jnp.float32 else a, tree)
+        observe = jax.jit(lambda s, o, a, r, n, d: I.observe(s, o, a, r, n, d, yes, cfg)[0])
+        end = jax.jit(lambda s: I.end_trial(s, yes, cfg))
+        st = f64(I.init(jax.random.PRNGKey(seed), cfg))
+        out = []
+        for t, (o, idx, r, nobs, done) in enumerate(trans):
+            st = observe(st, jnp.asarray(o, jnp.float64), jnp.asarray(idx),
+                         jnp.asarray(r, jnp.float64), jnp.asarray(nobs, jnp.float64),
+                         jnp.asarray(done))
+            out.append(np.concatenate([I.q_vector(st.q.beta), st.actor.beta[:, 0]]))
+            if done:
+                st = f64(end(st))  # its fresh trace float64 too
+                if t in draws:
+                    nets = f64(draws[t])
+                    if cfg.keep_after and bool(st.kept.has):
+                        nets = (st.kept.q, st.kept.actor, st.kept.q_rls, st.kept.actor_rls)
+                    st = I.redraw(st, cfg)._replace(q=nets[0], actor=nets[1], q_rls=nets[2],
+                                                    actor_rls=nets[3])
+                    st = f64(st)
+        return np.asarray(out)
+
+
+def _gap(a, b):
+    """Per step, the largest difference of each ELM's output weights relative to their
+    scale (the larger of 1 and the largest weight)."""
+    k = a.shape[1] // 3
+    parts = ((slice(0, 2 * k)), slice(2 * k, 3 * k))
+    return np.stack([np.max(np.abs(a[:, p] - b[:, p]), axis=1)
+                     / np.maximum(1.0, np.max(np.abs(b[:, p]), axis=1)) for p in parts], 1)
+
+
+@pytest.mark.parametrize("n_steps", [10_000])
+def test_steps_match_the_jax_learner(unit, n_steps):
+    seed = 1
+    c_w, j_w, (trans, draws), ties, falls = _run(unit.cfg, unit, n_steps, seed)
+    exact = _replay(unit.cfg, seed, trans, draws)
+    c_j, c_x, j_x = _gap(c_w, j_w), _gap(c_w, exact), _gap(j_w, exact)
+    print(f"C-JAX {c_j.max(0)} (median {np.median(c_j, 0)}), C-float64 {c_x.max(0)}, "
+          f"JAX-float64 {j_x.max(0)}; ties {ties}, falls {falls}, redraws {len(draws)}")
+    assert falls >= 5 and draws  # the run crosses trials, re-draws, the noise's decay
+    # the unit is as near exact arithmetic as JAX's float32 is: the two float32 learners
+    # part where the LSTD solve amplifies rounding (a Sherman-Morrison denominator near
+    # 0), and there both part from float64 alike
+    assert np.all(c_x.max(0) <= 3 * j_x.max(0) + 1e-5), (c_x.max(0), j_x.max(0))
+    assert np.all(np.median(c_j, 0) < 1e-4), np.median(c_j, 0)
+    assert np.all(c_j.max(0) <= j_x.max(0)), (c_j.max(0), j_x.max(0))
+    # an action differs only where u + noise lies within the weights' gap of a midpoint
+    assert ties <= n_steps // 200, ties
