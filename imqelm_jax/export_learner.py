@@ -333,11 +333,26 @@ class Unit:
         return {name: raw[off:off + int(np.prod(shape))].reshape(shape).copy()
                 for name, (off, shape) in self.layout.items()}
 
-    def sigma(self) -> float:
+    def _tail(self) -> int:
+        """The offset (in floats) of ``sigma``, after the nets and the traces."""
         off = sum(int(np.prod(s)) for _, s in self.layout.values())
+        return off + (4 * (self.cfg.n_hidden + 1) if self.cfg.critic_lambda else 0)
+
+    def sigma(self) -> float:
+        return float(np.frombuffer(self._state.raw, np.float32)[self._tail()])
+
+    def set_state(self, nets: dict, trace, sigma: float, trial_t: int, t: int) -> None:
+        """Overwrites the ELMs (:func:`nets_layout`'s names), the traces (``critic_lambda``
+        > 0), the noise's std and the counters, so that one step can start from a state
+        the JAX learner reached (the kept copy and the history stay)."""
+        raw = np.frombuffer(self._state, np.float32)
+        for name, (off, shape) in self.layout.items():
+            raw[off:off + int(np.prod(shape))] = np.asarray(nets[name], np.float32).ravel()
+        tail = self._tail()
         if self.cfg.critic_lambda:
-            off += 4 * (self.cfg.n_hidden + 1)
-        return float(np.frombuffer(self._state.raw, np.float32)[off])
+            raw[tail - 4 * (self.cfg.n_hidden + 1):tail] = np.asarray(trace, np.float32).ravel()
+        raw[tail] = sigma
+        raw[tail + 1:tail + 3] = np.asarray([trial_t, t], np.int32).view(np.float32)
 
 
 def main(argv=None) -> None:

@@ -104,12 +104,13 @@ def _replay(cfg, seed, trans, draws):
     """The JAX learner in float64 on the same transitions, hidden draws and falls: the
     weights exact arithmetic gives, per step (steps, 3k)."""
     yes = jnp.asarray(True)
+    init = I.init(jax.random.PRNGKey(seed), cfg)  # drawn in float32, as the run's
     with jax.enable_x64(True):
         f64 = lambda tree: jax.tree.map(  # noqa: E731
             lambda a: jnp.asarray(a, jnp.float64) if a.dtype == jnp.float32 else a, tree)
         observe = jax.jit(lambda s, o, a, r, n, d: I.observe(s, o, a, r, n, d, yes, cfg)[0])
         end = jax.jit(lambda s: I.end_trial(s, yes, cfg))
-        st = f64(I.init(jax.random.PRNGKey(seed), cfg))
+        st = f64(init)
         out = []
         for t, (o, idx, r, nobs, done) in enumerate(trans):
             st = observe(st, jnp.asarray(o, jnp.float64), jnp.asarray(idx),
@@ -126,6 +127,36 @@ def _replay(cfg, seed, trans, draws):
                                                     actor_rls=nets[3])
                     st = f64(st)
         return np.asarray(out)
+
+
+def _one_steps(cfg, unit, trans, draws):
+    """Each step of the unit from the state the JAX float32 learner had before it, against
+    that learner's step: the per-step gaps (steps, 2) with no rounding carried over."""
+    yes = jnp.asarray(True)
+    observe = jax.jit(lambda s, o, a, r, n, d: I.observe(s, o, a, r, n, d, yes, cfg)[0])
+    end = jax.jit(lambda s: I.end_trial(s, yes, cfg))
+    redraw = jax.jit(lambda s: I.redraw(s, cfg))
+    st = I.init(jax.random.PRNGKey(1), cfg)
+    c_w, j_w = [], []
+    for t, (o, idx, r, nobs, done) in enumerate(trans):
+        unit.set_state({"w_q": st.q.w, "b_q": st.q.b, "q_vec": I.q_vector(st.q.beta),
+                        "lstd_b": st.q_rls.beta, "lstd_p": st.q_rls.p, "w_a": st.actor.w,
+                        "b_a": st.actor.b, "beta_a": st.actor.beta, "p_a": st.actor_rls.p},
+                       st.trace, float(st.sigma), int(st.trial_t), int(st.t))
+        unit.observe(o, idx, r, nobs, done)
+        st = observe(st, o, jnp.asarray(idx), jnp.float32(r), nobs, jnp.asarray(done))
+        nets = unit.nets()
+        c_w.append(np.concatenate([nets["q_vec"], nets["beta_a"]]))
+        j_w.append(np.concatenate([I.q_vector(st.q.beta), st.actor.beta[:, 0]]))
+        if done:
+            st = end(st)
+            if t in draws:
+                fresh = not (cfg.keep_after and bool(st.kept.has))
+                st = redraw(st)
+                if fresh:
+                    st = st._replace(q=draws[t][0], actor=draws[t][1], q_rls=draws[t][2],
+                                     actor_rls=draws[t][3])
+    return _gap(np.asarray(c_w), np.asarray(j_w))
 
 
 def _gap(a, b):
@@ -146,11 +177,16 @@ def test_steps_match_the_jax_learner(unit, n_steps):
     print(f"C-JAX {c_j.max(0)} (median {np.median(c_j, 0)}), C-float64 {c_x.max(0)}, "
           f"JAX-float64 {j_x.max(0)}; ties {ties}, falls {falls}, redraws {len(draws)}")
     assert falls >= 5 and draws  # the run crosses trials, re-draws, the noise's decay
-    # the unit is as near exact arithmetic as JAX's float32 is: the two float32 learners
-    # part where the LSTD solve amplifies rounding (a Sherman-Morrison denominator near
-    # 0), and there both part from float64 alike
-    assert np.all(c_x.max(0) <= 3 * j_x.max(0) + 1e-5), (c_x.max(0), j_x.max(0))
+    # one step from the same state: float32 rounding (A^-1's conditioning on Q's)
+    one = _one_steps(unit.cfg, unit, trans[:3000], draws)
+    print(f"one step: C-JAX {one.max(0)}")
+    assert np.all(one.max(0) < [1e-4, 1e-5]), one.max(0)
+    # before rounding has had time to grow the two agree to float32's own precision
+    assert c_j[:100].max() < 1e-4, c_j[:100].max(0)
     assert np.all(np.median(c_j, 0) < 1e-4), np.median(c_j, 0)
-    assert np.all(c_j.max(0) <= j_x.max(0)), (c_j.max(0), j_x.max(0))
+    # after, the LSTD solve amplifies rounding where its Sherman-Morrison denominator
+    # nears 0, and both float32 learners part from exact arithmetic (float64): the unit
+    # parts no further than JAX does
+    assert c_x.max() <= 3 * j_x.max(), (c_x.max(0), j_x.max(0))
     # an action differs only where u + noise lies within the weights' gap of a midpoint
     assert ties <= n_steps // 200, ties
