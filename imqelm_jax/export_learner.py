@@ -341,6 +341,12 @@ class Unit:
     def sigma(self) -> float:
         return float(np.frombuffer(self._state.raw, np.float32)[self._tail()])
 
+    def counters(self) -> tuple[int, int]:
+        """``(trial_t, t)``: the steps of the trial and of the run."""
+        tail = self._tail()
+        raw = np.frombuffer(self._state.raw, np.float32)[tail + 1:tail + 3]
+        return tuple(int(v) for v in raw.view(np.int32))
+
     def set_state(self, nets: dict, trace, sigma: float, trial_t: int, t: int) -> None:
         """Overwrites the ELMs (:func:`nets_layout`'s names), the traces (``critic_lambda``
         > 0), the noise's std and the counters, so that one step can start from a state

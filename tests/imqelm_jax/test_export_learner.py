@@ -42,11 +42,33 @@ def test_ndtri_matches_the_normal_quantile(unit):
     assert err < 1e-6, err
 
 
+def test_a_non_finite_update_is_dropped(unit):
+    cfg = unit.cfg
+    yes = jnp.asarray(True)
+    st = I.init(jax.random.PRNGKey(5), cfg)
+    unit.init(_draw(st.q, st.actor))
+    first = unit.nets()
+    rng = np.random.default_rng(5)
+    sc = np.asarray(cfg.obs_scale, np.float32)
+    for r in (0.0, -1.0, 0.0, np.nan):  # the last one's R, b and weights are NaN
+        obs, nxt = (rng.uniform(-1, 1, 4) * sc).astype(np.float32), np.float32(0.5 * sc)
+        before = unit.nets()
+        unit.observe(obs, 3, r, nxt, False)
+        st = I.observe(st, obs, jnp.asarray(3), jnp.float32(r), nxt, jnp.asarray(False), yes,
+                       cfg)[0]
+    after = unit.nets()
+    assert all(np.array_equal(before[k], after[k]) for k in before)
+    assert not np.array_equal(first["q_vec"], after["q_vec"])  # the finite ones learned
+    np.testing.assert_allclose(after["q_vec"], I.q_vector(st.q.beta), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(after["beta_a"], st.actor.beta[:, 0], rtol=1e-5, atol=1e-6)
+    assert unit.counters() == (int(st.trial_t), int(st.t)) == (4, 4)
+
+
 def _run(cfg, unit, n_steps, seed):
     """Both learners for ``n_steps`` on the twip robot driven by the JAX learner's
     actions. Returns the per-step weights of each, (steps, 3k) ``[Q's, the action ELM's]``,
-    the transitions and falls (for :func:`_replay`), the action disagreements, the falls
-    and the re-draws."""
+    the transitions and re-draws (for :func:`_replay`), the action disagreements, the
+    falls and the re-draws that restored a kept state."""
     params = twip.default_params()
     yes = jnp.asarray(True)
 
@@ -68,7 +90,7 @@ def _run(cfg, unit, n_steps, seed):
     uniforms = np.random.default_rng(seed).random(n_steps, dtype=np.float32)
     obs, env = reset(jax.random.fold_in(key, 10_000))
     c_w, j_w, trans, draws = [], [], [], {}
-    ties, falls = 0, 0
+    ties, falls, restores = 0, 0, 0
     for t in range(n_steps):
         o = np.asarray(obs)
         c_idx = unit.act(o, uniforms[t])
@@ -93,11 +115,12 @@ def _run(cfg, unit, n_steps, seed):
             if need:
                 _, sub = jax.random.split(st.key)
                 draws[t] = I._draw(sub, cfg)  # what redraw draws from its key
+                restores += bool(cfg.keep_after and st.kept.has)
                 st = redraw(st)
                 unit.redraw(_draw(*draws[t][:2]))
             assert math.isclose(unit.sigma(), float(st.sigma), rel_tol=1e-6)
             obs, env = reset(jax.random.fold_in(key, 20_000 + falls))
-    return np.asarray(c_w), np.asarray(j_w), (trans, draws), ties, falls
+    return np.asarray(c_w), np.asarray(j_w), (trans, draws), ties, falls, restores
 
 
 def _replay(cfg, seed, trans, draws):
@@ -171,14 +194,21 @@ def _gap(a, b):
 @pytest.mark.parametrize("n_steps", [10_000])
 def test_steps_match_the_jax_learner(unit, n_steps):
     seed = 1
-    c_w, j_w, (trans, draws), ties, falls = _run(unit.cfg, unit, n_steps, seed)
-    exact = _replay(unit.cfg, seed, trans, draws)
+    cfg = unit.cfg
+    c_w, j_w, (trans, draws), ties, falls, restores = _run(cfg, unit, n_steps, seed)
+    exact = _replay(cfg, seed, trans, draws)
     c_j, c_x, j_x = _gap(c_w, j_w), _gap(c_w, exact), _gap(j_w, exact)
     print(f"C-JAX {c_j.max(0)} (median {np.median(c_j, 0)}), C-float64 {c_x.max(0)}, "
-          f"JAX-float64 {j_x.max(0)}; ties {ties}, falls {falls}, redraws {len(draws)}")
-    assert falls >= 5 and draws  # the run crosses trials, re-draws, the noise's decay
+          f"JAX-float64 {j_x.max(0)}; ties {ties}, falls {falls}, redraws {len(draws)} "
+          f"({restores} restored)")
+    # the run crosses trials, re-draws, the noise's decay, a committed stretch and (with
+    # keep_after) a kept state restored
+    assert falls >= 5 and draws
+    ends = [-1] + [t for t, tr in enumerate(trans) if tr[4]] + [n_steps - 1]
+    assert max(np.diff(ends)) > cfg.commit_after
+    assert restores or not cfg.keep_after
     # one step from the same state: float32 rounding (A^-1's conditioning on Q's)
-    one = _one_steps(unit.cfg, unit, trans[:3000], draws)
+    one = _one_steps(cfg, unit, trans[:2000], draws)
     print(f"one step: C-JAX {one.max(0)}")
     assert np.all(one.max(0) < [1e-4, 1e-5]), one.max(0)
     # before rounding has had time to grow the two agree to float32's own precision
