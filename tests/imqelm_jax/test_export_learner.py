@@ -3,6 +3,7 @@ compiled with the system compiler, fed the JAX learner's hidden draws, uniforms 
 transitions on the robot, it keeps the same output weights and picks the same actions
 step after step, falls and re-draws included."""
 
+import dataclasses
 import math
 import shutil
 
@@ -152,20 +153,25 @@ def _replay(cfg, seed, trans, draws):
         return np.asarray(out)
 
 
-def _one_steps(cfg, unit, trans, draws):
+def _one_steps(cfg, unit, trans, draws, seed=1):
     """Each step of the unit from the state the JAX float32 learner had before it, against
-    that learner's step: the per-step gaps (steps, 2) with no rounding carried over."""
+    that learner's step: the per-step gaps (steps, 2) with no rounding carried over, and
+    the steps whose action (from a fresh uniform) differs."""
     yes = jnp.asarray(True)
     observe = jax.jit(lambda s, o, a, r, n, d: I.observe(s, o, a, r, n, d, yes, cfg)[0])
     end = jax.jit(lambda s: I.end_trial(s, yes, cfg))
     redraw = jax.jit(lambda s: I.redraw(s, cfg))
-    st = I.init(jax.random.PRNGKey(1), cfg)
-    c_w, j_w = [], []
+    act = jax.jit(lambda s, o, u: I.act(s, o, u, cfg)[0])
+    st = I.init(jax.random.PRNGKey(seed), cfg)
+    unit.init(_draw(st.q, st.actor))
+    uniforms = np.random.default_rng(seed + 1).random(len(trans), dtype=np.float32)
+    c_w, j_w, differ = [], [], 0
     for t, (o, idx, r, nobs, done) in enumerate(trans):
         unit.set_state({"w_q": st.q.w, "b_q": st.q.b, "q_vec": I.q_vector(st.q.beta),
                         "lstd_b": st.q_rls.beta, "lstd_p": st.q_rls.p, "w_a": st.actor.w,
                         "b_a": st.actor.b, "beta_a": st.actor.beta, "p_a": st.actor_rls.p},
                        st.trace, float(st.sigma), int(st.trial_t), int(st.t))
+        differ += unit.act(o, uniforms[t]) != int(act(st, o, jnp.float32(uniforms[t])))
         unit.observe(o, idx, r, nobs, done)
         st = observe(st, o, jnp.asarray(idx), jnp.float32(r), nobs, jnp.asarray(done))
         nets = unit.nets()
@@ -179,7 +185,7 @@ def _one_steps(cfg, unit, trans, draws):
                 if fresh:
                     st = st._replace(q=draws[t][0], actor=draws[t][1], q_rls=draws[t][2],
                                      actor_rls=draws[t][3])
-    return _gap(np.asarray(c_w), np.asarray(j_w))
+    return _gap(np.asarray(c_w), np.asarray(j_w)), differ
 
 
 def _gap(a, b):
@@ -208,9 +214,10 @@ def test_steps_match_the_jax_learner(unit, n_steps):
     assert max(np.diff(ends)) > cfg.commit_after
     assert restores or not cfg.keep_after
     # one step from the same state: float32 rounding (A^-1's conditioning on Q's)
-    one = _one_steps(cfg, unit, trans[:2000], draws)
-    print(f"one step: C-JAX {one.max(0)}")
+    one, differ = _one_steps(cfg, unit, trans[:2000], draws)
+    print(f"one step: C-JAX {one.max(0)}, actions differ {differ}")
     assert np.all(one.max(0) < [1e-4, 1e-5]), one.max(0)
+    assert differ <= 1, differ
     # before rounding has had time to grow the two agree to float32's own precision
     assert c_j[:100].max() < 1e-4, c_j[:100].max(0)
     assert np.all(np.median(c_j, 0) < 1e-4), np.median(c_j, 0)
@@ -220,3 +227,38 @@ def test_steps_match_the_jax_learner(unit, n_steps):
     assert c_x.max() <= 3 * j_x.max(), (c_x.max(0), j_x.max(0))
     # an action differs only where u + noise lies within the weights' gap of a midpoint
     assert ties <= n_steps // 200, ties
+
+
+#: the paths the presets leave out (no preset sets them), each from the paper preset's
+VARIANTS = {
+    "greedy-max-bootstrap": {"actor_target": "greedy", "bootstrap": "max"},
+    "greedy-deadband-sigmoid": {"actor_target": "greedy", "activation": "sigmoid"},
+    "plain-no-mirror-lambda": {"intrinsic": False, "mirror": False, "critic_lambda": 0.9},
+    "no-noise-gain-fscale": {"actor_noise": 0.0, "min_noise": 0.0, "action_input_gain": 0.5,
+                             "f_scale": 2.0, "actor_obs_scale": ()},
+}
+
+
+def _transitions(cfg, n, seed):
+    """``n`` transitions near the upright in the scaled inputs' range, one in ten a fall
+    (as tests/benchmarks/test_numpy_imqelm.py makes them), float32."""
+    rng = np.random.default_rng(seed)
+    sc = np.asarray(cfg.obs_scale)
+    obs, out = rng.uniform(-1, 1, 4) * sc, []
+    for _ in range(n):
+        nxt = obs + rng.normal(0, 0.3, 4) * sc
+        term = bool(rng.random() < 0.1)
+        out.append((obs.astype(np.float32), int(rng.integers(cfg.n_actions)),
+                    0.0 if abs(nxt[0]) < 0.025 else -1.0, nxt.astype(np.float32), term))
+        obs = rng.uniform(-1, 1, 4) * sc if term else nxt
+    return out
+
+
+@pytest.mark.parametrize("name", list(VARIANTS))
+def test_variants_step_as_the_jax_learner(name, tmp_path):
+    cfg = dataclasses.replace(config.preset("paper").agent, reinit_when_stuck=False,
+                              **VARIANTS[name])
+    unit = E.Unit(cfg, E.build(cfg, tmp_path))
+    one, differ = _one_steps(cfg, unit, _transitions(cfg, 300, seed=2), {}, seed=2)
+    assert np.all(one.max(0) < [1e-4, 1e-5]), one.max(0)
+    assert differ <= 1, differ
