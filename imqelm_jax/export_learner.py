@@ -83,30 +83,40 @@ def observe_flops(cfg: IMQELMConfig) -> int:
     """Floating-point operations of one learned observe step, counted as the unit does
     them (a multiply-add two; an activation, erf, tanh or division one each): the features
     of both ELMs at s and s', abar by erf, the LSTD update of the (2k, 2k) A^-1 and its
-    fixed point, the action ELM's RLS update; twice with ``mirror``."""
+    fixed point (critic "rls": the RLS update of the (2k, 2k) P), the action ELM's RLS
+    update; twice with ``mirror``; the finite check's sums."""
     n, k = cfg.n_hidden, cfg.n_hidden + 1
     k2, nl = 2 * k, len(cfg.force_levels)
+
+    def rls(m):  # / forgetting, P h, the denominator, the gain, the rank-one update,
+        # the symmetrisation, the error and the weights
+        return m * m + 2 * m * m + 2 * m + m + 2 * m * m + 2 * m * m + 4 * m
+
     actor = 2 * OBS_SIZE * n + 4 * n + 2 * k  # scale, features, output
     q = 2 * (OBS_SIZE + 1) * n + 4 * n
     abar = 0 if cfg.actor_noise == 0 else 6 * (nl - 1) + 2
-    lstd = (k2 * k2  # / forgetting
-            + 2 * k2 * k2 * 2  # iu, vi
-            + 2 * k2 + 2 * k2 * k2  # denominator, the rank-one update
-            + 3 * k2 + 2 * k2 * k2 + 3 * k2)  # b, the fixed point, kappa
-    trace = 2 * k2 if cfg.critic_lambda else 0
-    rls = k * k + 2 * k * k + 2 * k + k + 2 * k * k + 2 * k * k + 4 * k
-    one = (2 * actor + 2 * abar + 2 * q + 3 * k2 + 2 * k + 12 + lstd + trace
-           + actor + 2 * k + 6 + rls)
-    total = one * (2 if cfg.mirror else 1)
-    return total + 4 * (2 * k2 + k2 * k2 + 2 * k + k * k)  # the finite check's sums
+    if cfg.critic == "lstd":
+        critic = (k2 * k2  # / forgetting
+                  + 2 * k2 * k2 * 2  # iu, vi
+                  + 2 * k2 + 2 * k2 * k2  # denominator, the rank-one update
+                  + 3 * k2 + 2 * k2 * k2 + 3 * k2  # b, the fixed point, kappa
+                  + 2 + 3 * k2)  # r_eff, v
+        critic += 2 * k2 if _traced(cfg) else 0
+    else:
+        critic = 2 * k2 + 5 + rls(k2)  # Q(s, a), eq. 7's target
+    one = (2 * actor + 2 * abar + 2 * q + 3 * k2 + 2 * k + 6 + critic
+           + actor + 2 * k + 6 + rls(k))
+    finite = (k2 * k2 if cfg.critic == "rls" else k2) + k2 + k + k * k
+    return one * (2 if cfg.mirror else 1) + finite
 
 
 def _check(cfg: IMQELMConfig) -> None:
     validate(cfg)
-    if cfg.critic != "lstd":
-        raise NotImplementedError("the C learner implements critic 'lstd' only")
-    if cfg.bootstrap not in ("mean", "max"):
-        raise NotImplementedError(cfg.bootstrap)
+
+
+def _traced(cfg: IMQELMConfig) -> bool:
+    """LSTD(lambda)'s traces are kept (``imqelm._traced``)."""
+    return bool(cfg.critic_lambda) and cfg.critic == "lstd"
 
 
 def _defines(cfg: IMQELMConfig) -> list[str]:
@@ -114,7 +124,7 @@ def _defines(cfg: IMQELMConfig) -> list[str]:
     gl = cfg.gamma * cfg.critic_lambda
     v_fall = cfg.fall_scale * (-1.0 / (1.0 - cfg.gamma))
     lv = np.sort(np.asarray(cfg.force_levels, np.float32))
-    traced = bool(cfg.critic_lambda)
+    traced = _traced(cfg)
     return [
         f"#define IMQELM_N {n}",
         f"#define IMQELM_K {n + 1}",
@@ -123,6 +133,7 @@ def _defines(cfg: IMQELMConfig) -> list[str]:
         f"#define IMQELM_HISTORY {cfg.stuck_history}",
         f"#define IMQELM_DRAW_SIZE {draw_size(cfg)}",
         f"#define IMQELM_TRACED {int(traced)}",
+        f"#define IMQELM_RLS_CRITIC {int(cfg.critic == 'rls')}",
         f"#define IMQELM_KEEP_AFTER {cfg.keep_after}",
         f"#define IMQELM_COMMIT_AFTER {cfg.commit_after}",
         f"#define IMQELM_MIRROR {int(cfg.mirror)}",
@@ -178,8 +189,8 @@ typedef struct {
     float w_q[5 * IMQELM_N];     /* evaluation ELM's hidden weights, (5, n) row-major */
     float b_q[IMQELM_N];         /* and thresholds */
     float q_vec[IMQELM_K2];      /* output weights: V's column, then F's */
-    float lstd_b[IMQELM_K2];     /* LSTD's b */
-    float lstd_p[IMQELM_K2 * IMQELM_K2]; /* LSTD's A^-1 */
+    float lstd_b[IMQELM_K2];     /* LSTD's b (critic "rls": unused) */
+    float lstd_p[IMQELM_K2 * IMQELM_K2]; /* LSTD's A^-1 (critic "rls": its P) */
     float w_a[4 * IMQELM_N];     /* action ELM's hidden weights, (4, n) */
     float b_a[IMQELM_N];
     float beta_a[IMQELM_K];      /* action ELM's output weights */
@@ -217,7 +228,7 @@ def header(cfg: IMQELMConfig) -> str:
     """``learner.h`` for ``cfg``."""
     _check(cfg)
     return (_HEADER.replace("@DEFINES@", "\n".join(_defines(cfg)))
-            .replace("@TRACE@", _TRACE if cfg.critic_lambda else "")
+            .replace("@TRACE@", _TRACE if _traced(cfg) else "")
             .replace("@KEPT@", _KEPT if cfg.keep_after else ""))
 
 
@@ -336,7 +347,7 @@ class Unit:
     def _tail(self) -> int:
         """The offset (in floats) of ``sigma``, after the nets and the traces."""
         off = sum(int(np.prod(s)) for _, s in self.layout.values())
-        return off + (4 * (self.cfg.n_hidden + 1) if self.cfg.critic_lambda else 0)
+        return off + (4 * (self.cfg.n_hidden + 1) if _traced(self.cfg) else 0)
 
     def sigma(self) -> float:
         return float(np.frombuffer(self._state.raw, np.float32)[self._tail()])
@@ -355,7 +366,7 @@ class Unit:
         for name, (off, shape) in self.layout.items():
             raw[off:off + int(np.prod(shape))] = np.asarray(nets[name], np.float32).ravel()
         tail = self._tail()
-        if self.cfg.critic_lambda:
+        if _traced(self.cfg):
             raw[tail - 4 * (self.cfg.n_hidden + 1):tail] = np.asarray(trace, np.float32).ravel()
         raw[tail] = sigma
         raw[tail + 1:tail + 3] = np.asarray([trial_t, t], np.int32).view(np.float32)

@@ -138,6 +138,7 @@ static float improved(float u_now, float f_s, float abar) {
     return fminf(fmaxf(a_star, -IMQELM_ACTOR_CLIP), IMQELM_ACTOR_CLIP);
 }
 
+#if !IMQELM_RLS_CRITIC
 /* one recursive LSTD step (imqelm.lstd_update, eqs. 4, 5): A^-1 by Sherman-Morrison on
  * A <- forgetting A + z v^T, b <- forgetting b + z r_eff; Q's weights moved by kappa
  * toward A^-1 b */
@@ -163,27 +164,29 @@ static void lstd_update(imqelm_nets *n, const float z[K2], const float v[K2], fl
         n->q_vec[i] = n->q_vec[i] + IMQELM_KAPPA * (fixed - n->q_vec[i]);
     }
 }
+#endif
 
-/* the action ELM's rank-one RLS step toward target t (elm.rls_update_one) */
-static void rls_update(imqelm_nets *n, const float h[K], float t) {
-    float ph[K], gain[K], den = 1.0f, err;
-    float *p = n->p_a;
+/* a rank-one RLS step of len weights toward target t (elm.rls_update_one): the action
+ * ELM's, and with critic "rls" the evaluation ELM's (eq. 7's target) */
+static void rls_update(float *beta, float *p, const float *h, float t, float forget,
+                       int len) {
+    float ph[K2], gain[K2], den = 1.0f, err;
     int i, j;
-    for (i = 0; i < K * K; i++) p[i] = p[i] / IMQELM_A_FORGET;
-    for (i = 0; i < K; i++) ph[i] = dot(p + i * K, h, K);
-    den += dot(h, ph, K);
-    for (i = 0; i < K; i++) gain[i] = ph[i] / den;
-    for (i = 0; i < K; i++)
-        for (j = 0; j < K; j++) p[i * K + j] = p[i * K + j] - gain[i] * ph[j];
+    for (i = 0; i < len * len; i++) p[i] = p[i] / forget;
+    for (i = 0; i < len; i++) ph[i] = dot(p + i * len, h, len);
+    den += dot(h, ph, len);
+    for (i = 0; i < len; i++) gain[i] = ph[i] / den;
+    for (i = 0; i < len; i++)
+        for (j = 0; j < len; j++) p[i * len + j] = p[i * len + j] - gain[i] * ph[j];
     /* kept symmetric against round-off */
-    for (i = 0; i < K; i++)
-        for (j = i; j < K; j++) {
-            float m = 0.5f * (p[i * K + j] + p[j * K + i]);
-            p[i * K + j] = m;
-            p[j * K + i] = m;
+    for (i = 0; i < len; i++)
+        for (j = i; j < len; j++) {
+            float m = 0.5f * (p[i * len + j] + p[j * len + i]);
+            p[i * len + j] = m;
+            p[j * len + i] = m;
         }
-    err = t - dot(h, n->beta_a, K);
-    for (i = 0; i < K; i++) n->beta_a[i] += gain[i] * err;
+    err = t - dot(h, beta, len);
+    for (i = 0; i < len; i++) beta[i] += gain[i] * err;
 }
 
 /* one closed-form solve of each ELM for (s, a, r, s') (imqelm._learn); side picks the
@@ -215,6 +218,14 @@ static void learn(imqelm_learner_state *s, const float obs[4], float level, floa
     v_next = terminal ? IMQELM_V_FALL : v_n;
     /* eq. 1's H = tanh(lam V / 2), eq. 6's R = xi H + eta r */
     big_r = IMQELM_XI * tanhf(IMQELM_HALF_LAM * v_next) + IMQELM_ETA * r_ex;
+#if IMQELM_RLS_CRITIC
+    {   /* eq. 7's target (with eq. 6's R); after a fall the fallen robot's value */
+        float q_sa = dot(x_sa, n->q_vec, K2);
+        float y = q_sa + IMQELM_KAPPA * (big_r + IMQELM_GAMMA * v_next - q_sa);
+        rls_update(n->q_vec, n->lstd_p, x_sa, y, IMQELM_C_FORGET, K2);
+        (void)r_eff; (void)v; (void)z; (void)side;
+    }
+#else
     /* the bootstrap's regressors at (s', abar(s')) carry no F; a fall's value enters
      * the reward instead */
     r_eff = big_r + (terminal ? IMQELM_GAMMA_V_FALL : 0.0f);
@@ -233,12 +244,13 @@ static void learn(imqelm_learner_state *s, const float obs[4], float level, floa
     (void)side;
 #endif
     lstd_update(n, z, v, r_eff);
+#endif
     /* eq. 8's a* at s_t, read off the updated evaluation ELM (abar(s) unchanged: the
      * action ELM has not moved yet) */
     actor_features(n, obs, h_a);
     u_now = dot(h_a, n->beta_a, K);
     f_s = IMQELM_F_SCALE * dot(h_s, n->q_vec + K, K);
-    rls_update(n, h_a, improved(u_now, f_s, abar));
+    rls_update(n->beta_a, n->p_a, h_a, improved(u_now, f_s, abar), IMQELM_A_FORGET, K);
 }
 
 static float sum(const float *a, int len) {
@@ -301,9 +313,10 @@ void imqelm_learner_observe(imqelm_learner_state *s, const float obs[4], int act
             }
             learn(s, mo, -level, r_ex, mn, terminal, 1);
         }
-        /* a sum is finite iff every term is; Q's weights (A^-1 b) stand in for A^-1 */
-        f = sum(s->nets.lstd_b, K2) + sum(s->nets.q_vec, K2) + sum(s->nets.beta_a, K)
-            + sum(s->nets.p_a, K * K);
+        /* a sum is finite iff every term is; with LSTD, Q's weights (A^-1 b) stand in
+         * for A^-1 (imqelm.observe) */
+        f = IMQELM_RLS_CRITIC ? sum(s->nets.lstd_p, K2 * K2) : sum(s->nets.lstd_b, K2);
+        f += sum(s->nets.q_vec, K2) + sum(s->nets.beta_a, K) + sum(s->nets.p_a, K * K);
         if (!isfinite(f)) {
             s->nets = saved;
 #if IMQELM_TRACED

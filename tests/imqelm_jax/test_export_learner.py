@@ -234,6 +234,8 @@ VARIANTS = {
     "greedy-max-bootstrap": {"actor_target": "greedy", "bootstrap": "max"},
     "greedy-deadband-sigmoid": {"actor_target": "greedy", "activation": "sigmoid"},
     "plain-no-mirror-lambda": {"intrinsic": False, "mirror": False, "critic_lambda": 0.9},
+    "rls-critic": {"critic": "rls"},
+    "rls-critic-greedy-max": {"critic": "rls", "actor_target": "greedy", "bootstrap": "max"},
     "no-noise-gain-fscale": {"actor_noise": 0.0, "min_noise": 0.0, "action_input_gain": 0.5,
                              "f_scale": 2.0, "actor_obs_scale": ()},
 }
