@@ -164,6 +164,14 @@ def _defines(cfg: IMQELMConfig) -> list[str]:
         f"#define IMQELM_NOISE_DECAY {_f(cfg.noise_decay)}",
         f"#define IMQELM_MIN_NOISE {_f(cfg.min_noise)}",
         f"#define IMQELM_LV_MAX {_f(lv[-1])}",
+    ]
+
+
+def _arrays(cfg: IMQELMConfig) -> list[str]:
+    """The config's arrays, in ``learner.c`` (in the header each file that includes it
+    and does not read one would warn of an unused static)."""
+    lv = np.sort(np.asarray(cfg.force_levels, np.float32))
+    return [
         _arr("IMQELM_LEVELS", cfg.force_levels),
         _arr("IMQELM_OBS_SCALE", cfg.obs_scale),
         _arr("IMQELM_ACTOR_SCALE", cfg.actor_obs_scale or cfg.obs_scale),
@@ -235,7 +243,8 @@ def header(cfg: IMQELMConfig) -> str:
 def source(cfg: IMQELMConfig) -> str:
     """``learner.c`` for ``cfg``."""
     _check(cfg)
-    return (learner_c.SOURCE.replace("@ACTIVATION@", _C_ACT[cfg.activation])
+    return (learner_c.SOURCE.replace("@ARRAYS@", "\n".join(_arrays(cfg)))
+            .replace("@ACTIVATION@", _C_ACT[cfg.activation])
             .replace("@FLOPS@", str(observe_flops(cfg))))
 
 

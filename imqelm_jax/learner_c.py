@@ -14,6 +14,8 @@ SOURCE = r"""/* IM-Q-ELM's learner (imqelm_jax.imqelm) for one run: see learner.
 #define K2 IMQELM_K2
 #define N IMQELM_N
 
+@ARRAYS@
+
 /* The inverse normal CDF: Wichura's AS241 PPND7 (Applied Statistics 37, 1988), the
  * algorithm's single-precision form: a rational in (p - 1/2)^2 for |p - 1/2| <= 0.425
  * (about 1e-7 relative; its coefficients are all of one sign, so float32 loses nothing to

@@ -6,6 +6,7 @@ step after step, falls and re-draws included."""
 import dataclasses
 import math
 import shutil
+import subprocess
 
 import jax
 import jax.numpy as jnp
@@ -29,6 +30,23 @@ def _draw(q, actor) -> np.ndarray:
 def unit(request, tmp_path_factory):
     cfg = config.preset(request.param).agent
     return E.Unit(cfg, E.build(cfg, tmp_path_factory.mktemp(request.param)))
+
+
+def test_the_header_stands_alone(tmp_path):
+    # another file that includes learner.h compiles under the unit's flags
+    cfg = config.preset("realistic").agent
+    E.write(cfg, tmp_path)
+    probe = tmp_path / "probe.c"
+    probe.write_text('#include "learner.h"\n'
+                     "static imqelm_learner_state s;\n"
+                     "int probe(const float *draw) {\n"
+                     "    imqelm_learner_init(&s, draw);\n"
+                     "    return IMQELM_DRAW_SIZE;\n}\n")
+    cc = shutil.which("cc") or shutil.which("gcc")
+    r = subprocess.run([cc, *E.CFLAGS, f"-I{tmp_path}", "-c", str(probe), "-o",
+                        str(tmp_path / "probe.o")], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert E.draw_size(cfg) == 12 * cfg.n_hidden + 1
 
 
 def test_ndtri_matches_the_normal_quantile(unit):
