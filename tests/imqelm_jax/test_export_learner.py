@@ -22,6 +22,20 @@ pytestmark = pytest.mark.skipif(shutil.which("cc") is None and shutil.which("gcc
                                 reason="no C compiler")
 
 
+@jax.jit
+def _weights(st):
+    """Q's output weights, then the action ELM's: what the tests compare."""
+    return jnp.concatenate([I.q_vector(st.q.beta), st.actor.beta[:, 0]])
+
+
+@jax.jit
+def _nets(st):
+    """The state's ELMs in the unit's layout (``export_learner.nets_layout``), flat."""
+    parts = (st.q.w, st.q.b, I.q_vector(st.q.beta), st.q_rls.beta, st.q_rls.p, st.actor.w,
+             st.actor.b, st.actor.beta, st.actor_rls.p)
+    return jnp.concatenate([jnp.ravel(a).astype(jnp.float32) for a in parts])
+
+
 def _draw(q, actor) -> np.ndarray:
     return E.hidden_draw(q.w, q.b, actor.w, actor.b, actor.beta[:, 0])
 
@@ -64,6 +78,7 @@ def test_ndtri_matches_the_normal_quantile(unit):
 def test_a_non_finite_update_is_dropped(unit):
     cfg = unit.cfg
     yes = jnp.asarray(True)
+    observe = jax.jit(lambda s, o, a, r, n, d: I.observe(s, o, a, r, n, d, yes, cfg)[0])
     st = I.init(jax.random.PRNGKey(5), cfg)
     unit.init(_draw(st.q, st.actor))
     first = unit.nets()
@@ -73,8 +88,7 @@ def test_a_non_finite_update_is_dropped(unit):
         obs, nxt = (rng.uniform(-1, 1, 4) * sc).astype(np.float32), np.float32(0.5 * sc)
         before = unit.nets()
         unit.observe(obs, 3, r, nxt, False)
-        st = I.observe(st, obs, jnp.asarray(3), jnp.float32(r), nxt, jnp.asarray(False), yes,
-                       cfg)[0]
+        st = observe(st, obs, jnp.asarray(3), jnp.float32(r), nxt, jnp.asarray(False))
     after = unit.nets()
     assert all(np.array_equal(before[k], after[k]) for k in before)
     assert not np.array_equal(first["q_vec"], after["q_vec"])  # the finite ones learned
@@ -124,7 +138,7 @@ def _run(cfg, unit, n_steps, seed):
         trans.append((o, idx, float(r), np.asarray(obs), done))
         nets = unit.nets()
         c_w.append(np.concatenate([nets["q_vec"], nets["beta_a"]]))
-        j_w.append(np.concatenate([I.q_vector(st.q.beta), st.actor.beta[:, 0]]))
+        j_w.append(_weights(st))
         if done:
             falls += 1
             st = end(st)
@@ -158,7 +172,7 @@ def _replay(cfg, seed, trans, draws):
             st = observe(st, jnp.asarray(o, jnp.float64), jnp.asarray(idx),
                          jnp.asarray(r, jnp.float64), jnp.asarray(nobs, jnp.float64),
                          jnp.asarray(done))
-            out.append(np.concatenate([I.q_vector(st.q.beta), st.actor.beta[:, 0]]))
+            out.append(_weights(st))
             if done:
                 st = f64(end(st))  # its fresh trace float64 too
                 if t in draws:
@@ -185,16 +199,16 @@ def _one_steps(cfg, unit, trans, draws, seed=1):
     uniforms = np.random.default_rng(seed + 1).random(len(trans), dtype=np.float32)
     c_w, j_w, differ = [], [], 0
     for t, (o, idx, r, nobs, done) in enumerate(trans):
-        unit.set_state({"w_q": st.q.w, "b_q": st.q.b, "q_vec": I.q_vector(st.q.beta),
-                        "lstd_b": st.q_rls.beta, "lstd_p": st.q_rls.p, "w_a": st.actor.w,
-                        "b_a": st.actor.b, "beta_a": st.actor.beta, "p_a": st.actor_rls.p},
+        flat = np.asarray(_nets(st))
+        unit.set_state({name: flat[off:off + int(np.prod(shape))]
+                        for name, (off, shape) in unit.layout.items()},
                        st.trace, float(st.sigma), int(st.trial_t), int(st.t))
         differ += unit.act(o, uniforms[t]) != int(act(st, o, jnp.float32(uniforms[t])))
         unit.observe(o, idx, r, nobs, done)
         st = observe(st, o, jnp.asarray(idx), jnp.float32(r), nobs, jnp.asarray(done))
         nets = unit.nets()
         c_w.append(np.concatenate([nets["q_vec"], nets["beta_a"]]))
-        j_w.append(np.concatenate([I.q_vector(st.q.beta), st.actor.beta[:, 0]]))
+        j_w.append(_weights(st))
         if done:
             st = end(st)
             if t in draws:
