@@ -295,7 +295,9 @@ def build(cfg: IMQELMConfig, folder) -> Path:
 
 
 class Unit:
-    """The compiled unit for one config: its state in a buffer, its entry points."""
+    """The compiled unit for one config: its state in a buffer, its entry points. A
+    library's path is loaded once a process (dlopen hands back the first load), so each
+    config is built into a folder of its own."""
 
     def __init__(self, cfg: IMQELMConfig, library):
         self.cfg = cfg
@@ -318,17 +320,21 @@ class Unit:
         self._obs, self._next = (ctypes.c_float * 4)(), (ctypes.c_float * 4)()
         self.layout = nets_layout(cfg)
 
-    @staticmethod
-    def _floats(a):
-        a = np.ascontiguousarray(a, np.float32)
+    def _draw(self, draw):
+        """The draw as contiguous float32 (the caller holds it while C reads the pointer)."""
+        a = np.ascontiguousarray(draw, np.float32)
+        if a.size != draw_size(self.cfg):
+            raise ValueError(f"a hidden draw has {draw_size(self.cfg)} floats, got {a.size}")
         return a, a.ctypes.data_as(ctypes.POINTER(ctypes.c_float))
 
     def init(self, draw) -> None:
-        a, ptr = self._floats(draw)
+        """``imqelm_learner_init`` from a hidden draw (:func:`hidden_draw`)."""
+        a, ptr = self._draw(draw)
         self.lib.imqelm_learner_init(self._state, ptr)
 
     def redraw(self, draw) -> None:
-        a, ptr = self._floats(draw)
+        """``imqelm_learner_redraw``: the kept ELMs if any wait, else the draw."""
+        a, ptr = self._draw(draw)
         self.lib.imqelm_learner_redraw(self._state, ptr)
 
     def act(self, obs, uniform: float) -> int:
