@@ -1,0 +1,407 @@
+"""The paper's learner as a C99 unit: ``learner.h`` and ``learner.c`` generated for one
+:class:`~imqelm_jax.imqelm_config.IMQELMConfig`, the recursive closed-form IM-Q-ELM of
+:mod:`imqelm_jax.imqelm` for one unbatched run, in float32, with no allocation.
+
+The config is baked in (``#define``\\ s and ``static const`` arrays); the state is one
+fixed-size struct: both ELMs' hidden weights and thresholds, their output weights, the
+LSTD solve's A^-1 and b (eqs. 4, 5), the action ELM's RLS inverse, the eligibility traces
+(``critic_lambda`` > 0), the trial counters, the noise's std, the stall history and the
+kept copy (``keep_after`` > 0). The caller passes every random number: the hidden draw
+(:func:`hidden_draw` lays one out) and a uniform per action, so that a run of the unit can
+be compared step by step with the JAX learner fed the same numbers
+(``tests/imqelm_jax/test_export_learner.py``).
+
+Entry points (``S`` the state struct ``imqelm_learner_state``):
+
+* ``imqelm_learner_init(S*, const float *draw)``: the ELMs from a hidden draw, output
+  weights at their priors (``imqelm.init``);
+* ``imqelm_learner_act(S*, const float obs[4], float uniform) -> int``: the level index
+  (``imqelm.act``; the noise from the uniform through :c:func:`imqelm_ndtri`);
+* ``imqelm_learner_observe(S*, obs, action, r_ex, next_obs, terminal)``: steps 4-7 of the
+  paper (``imqelm.observe``: V, H of eq. 1, R of eq. 6, the LSTD(lambda) solve of eqs. 4,
+  5, 7, the action ELM's RLS fit to eq. 8's a*, the mirrored transition, the finite check,
+  ``commit_after`` and ``keep_after``);
+* ``imqelm_learner_end_trial(S*)``, ``imqelm_learner_needs_redraw(S*)`` and
+  ``imqelm_learner_redraw(S*, const float *draw)`` (``imqelm.end_trial``,
+  ``needs_redraw``, ``redraw``);
+* ``imqelm_learner_state_size()`` and ``imqelm_learner_observe_flops()``: the RAM the
+  state takes and the floating-point operations one observe step does.
+
+    from imqelm_jax import config, export_learner
+    export_learner.write(config.preset("paper").agent, "out/")  # out/learner.{h,c}
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+
+from imqelm_jax import learner_c
+from imqelm_jax.imqelm_config import OBS_SIZE, IMQELMConfig, validate
+
+#: the action ELM's hidden thresholds' range (``imqelm.ACTOR_BIAS_RANGE``; restated so that
+#: the generator imports no JAX)
+ACTOR_BIAS_RANGE = 1.0
+
+_C_ACT = {
+    "bipolar_sigmoid": "tanhf(0.5f * z)",
+    "tanh": "tanhf(z)",
+    "sigmoid": "1.0f / (1.0f + expf(-z))",
+    "relu": "z > 0.0f ? z : 0.0f",
+}
+
+
+def _f(v) -> str:
+    """A float32 literal that reads back as ``np.float32(v)``."""
+    return f"{float(np.float32(v)):.9e}f"
+
+
+def _arr(name: str, values) -> str:
+    vals = np.asarray(values, np.float32).ravel()
+    return f"static const float {name}[{vals.size}] = {{{', '.join(_f(v) for v in vals)}}};"
+
+
+def draw_size(cfg: IMQELMConfig) -> int:
+    """The floats of one hidden draw: w_q (5, n), b_q (n,), w_a (4, n), b_a (n,),
+    beta_a (n + 1,), each row-major, in that order."""
+    n = cfg.n_hidden
+    return (OBS_SIZE + 1) * n + n + OBS_SIZE * n + n + n + 1
+
+
+def hidden_draw(w_q, b_q, w_a, b_a, beta_a) -> np.ndarray:
+    """One hidden draw in the unit's layout (:func:`draw_size`), float32."""
+    parts = (w_q, b_q, w_a, b_a, beta_a)
+    return np.concatenate([np.asarray(a, np.float32).ravel() for a in parts])
+
+
+def observe_flops(cfg: IMQELMConfig) -> int:
+    """Floating-point operations of one learned observe step, counted as the unit does
+    them (a multiply-add two; an activation, erf, tanh or division one each): the features
+    of both ELMs at s and s', abar by erf, the LSTD update of the (2k, 2k) A^-1 and its
+    fixed point (critic "rls": the RLS update of the (2k, 2k) P), the action ELM's RLS
+    update; twice with ``mirror``; the finite check's sums."""
+    n, k = cfg.n_hidden, cfg.n_hidden + 1
+    k2, nl = 2 * k, len(cfg.force_levels)
+
+    def rls(m):  # / forgetting, P h, the denominator, the gain, the rank-one update,
+        # the symmetrisation, the error and the weights
+        return m * m + 2 * m * m + 2 * m + m + 2 * m * m + 2 * m * m + 4 * m
+
+    actor = 2 * OBS_SIZE * n + 4 * n + 2 * k  # scale, features, output
+    q = 2 * (OBS_SIZE + 1) * n + 4 * n
+    abar = 0 if cfg.actor_noise == 0 else 6 * (nl - 1) + 2
+    if cfg.critic == "lstd":
+        critic = (k2 * k2  # / forgetting
+                  + 2 * k2 * k2 * 2  # iu, vi
+                  + 2 * k2 + 2 * k2 * k2  # denominator, the rank-one update
+                  + 3 * k2 + 2 * k2 * k2 + 3 * k2  # b, the fixed point, kappa
+                  + 2 + 3 * k2)  # r_eff, v
+        critic += 2 * k2 if _traced(cfg) else 0
+    else:
+        critic = 2 * k2 + 5 + rls(k2)  # Q(s, a), eq. 7's target
+    one = (2 * actor + 2 * abar + 2 * q + 3 * k2 + 2 * k + 6 + critic
+           + actor + 2 * k + 6 + rls(k))
+    finite = (k2 * k2 if cfg.critic == "rls" else k2) + k2 + k + k * k
+    return one * (2 if cfg.mirror else 1) + finite
+
+
+def _check(cfg: IMQELMConfig) -> None:
+    validate(cfg)
+
+
+def _traced(cfg: IMQELMConfig) -> bool:
+    """LSTD(lambda)'s traces are kept (``imqelm._traced``)."""
+    return bool(cfg.critic_lambda) and cfg.critic == "lstd"
+
+
+def _defines(cfg: IMQELMConfig) -> list[str]:
+    n = cfg.n_hidden
+    gl = cfg.gamma * cfg.critic_lambda
+    v_fall = cfg.fall_scale * (-1.0 / (1.0 - cfg.gamma))
+    lv = np.sort(np.asarray(cfg.force_levels, np.float32))
+    traced = _traced(cfg)
+    return [
+        f"#define IMQELM_N {n}",
+        f"#define IMQELM_K {n + 1}",
+        f"#define IMQELM_K2 {2 * (n + 1)}",
+        f"#define IMQELM_N_LEVELS {len(cfg.force_levels)}",
+        f"#define IMQELM_HISTORY {cfg.stuck_history}",
+        f"#define IMQELM_DRAW_SIZE {draw_size(cfg)}",
+        f"#define IMQELM_TRACED {int(traced)}",
+        f"#define IMQELM_RLS_CRITIC {int(cfg.critic == 'rls')}",
+        f"#define IMQELM_KEEP_AFTER {cfg.keep_after}",
+        f"#define IMQELM_COMMIT_AFTER {cfg.commit_after}",
+        f"#define IMQELM_MIRROR {int(cfg.mirror)}",
+        f"#define IMQELM_LEARN {int(cfg.learn)}",
+        f"#define IMQELM_REINIT {int(cfg.reinit_when_stuck)}",
+        f"#define IMQELM_STUCK_DIFF {cfg.stuck_diff}",
+        f"#define IMQELM_BOOT_MAX {int(cfg.bootstrap == 'max')}",
+        f"#define IMQELM_GREEDY {int(cfg.actor_target == 'greedy')}",
+        f"#define IMQELM_HAS_NOISE {int(cfg.actor_noise != 0)}",
+        f"#define IMQELM_GAMMA {_f(cfg.gamma)}",
+        f"#define IMQELM_KAPPA {_f(cfg.kappa)}",
+        f"#define IMQELM_XI {_f(cfg.effective_xi)}",
+        f"#define IMQELM_ETA {_f(cfg.eta)}",
+        f"#define IMQELM_HALF_LAM {_f(0.5 * cfg.lam)}",
+        f"#define IMQELM_GAMMA_LAMBDA {_f(gl)}",
+        f"#define IMQELM_V_FALL {_f(v_fall)}",
+        f"#define IMQELM_GAMMA_V_FALL {_f(cfg.gamma * v_fall)}",
+        f"#define IMQELM_F_SCALE {_f(cfg.f_scale)}",
+        f"#define IMQELM_GAIN {_f(cfg.action_input_gain)}",
+        f"#define IMQELM_RIDGE {_f(cfg.ridge)}",
+        f"#define IMQELM_C_FORGET {_f(cfg.critic_forgetting)}",
+        f"#define IMQELM_A_FORGET {_f(cfg.actor_forgetting)}",
+        f"#define IMQELM_ACTOR_STEP {_f(cfg.actor_step)}",
+        f"#define IMQELM_ACTOR_CLIP {_f(cfg.actor_clip)}",
+        f"#define IMQELM_DEADBAND {_f(cfg.actor_deadband)}",
+        f"#define IMQELM_RATE_COST {_f(cfg.rate_cost)}",
+        f"#define IMQELM_ACTOR_NOISE {_f(cfg.actor_noise)}",
+        f"#define IMQELM_NOISE_DECAY {_f(cfg.noise_decay)}",
+        f"#define IMQELM_MIN_NOISE {_f(cfg.min_noise)}",
+        f"#define IMQELM_LV_MAX {_f(lv[-1])}",
+    ]
+
+
+def _arrays(cfg: IMQELMConfig) -> list[str]:
+    """The config's arrays, in ``learner.c`` (in the header each file that includes it
+    and does not read one would warn of an unused static)."""
+    lv = np.sort(np.asarray(cfg.force_levels, np.float32))
+    return [
+        _arr("IMQELM_LEVELS", cfg.force_levels),
+        _arr("IMQELM_OBS_SCALE", cfg.obs_scale),
+        _arr("IMQELM_ACTOR_SCALE", cfg.actor_obs_scale or cfg.obs_scale),
+        # mean_level's sum over the sorted levels' midpoints (imqelm.mean_level)
+        _arr("IMQELM_MIDS", 0.5 * (lv[1:] + lv[:-1])),
+        _arr("IMQELM_GAPS", lv[1:] - lv[:-1]),
+    ]
+
+
+_HEADER = """\
+/* IM-Q-ELM's learner (imqelm_jax.imqelm), one run, float32, no allocation.
+ * Generated by imqelm_jax.export_learner for one config (docs/export.md). C99; -lm. */
+#ifndef IMQELM_LEARNER_H
+#define IMQELM_LEARNER_H
+
+#include <stddef.h>
+#include <stdint.h>
+
+@DEFINES@
+
+/* what a re-draw replaces and keep_after keeps: both ELMs, hidden and output */
+typedef struct {
+    float w_q[5 * IMQELM_N];     /* evaluation ELM's hidden weights, (5, n) row-major */
+    float b_q[IMQELM_N];         /* and thresholds */
+    float q_vec[IMQELM_K2];      /* output weights: V's column, then F's */
+    float lstd_b[IMQELM_K2];     /* LSTD's b (critic "rls": unused) */
+    float lstd_p[IMQELM_K2 * IMQELM_K2]; /* LSTD's A^-1 (critic "rls": its P) */
+    float w_a[4 * IMQELM_N];     /* action ELM's hidden weights, (4, n) */
+    float b_a[IMQELM_N];
+    float beta_a[IMQELM_K];      /* action ELM's output weights */
+    float p_a[IMQELM_K * IMQELM_K]; /* its RLS inverse */
+} imqelm_nets;
+
+typedef struct {
+    imqelm_nets nets;
+@TRACE@    float sigma;                 /* the exploration noise's std now */
+    int32_t trial_t, t;          /* steps of the trial, of the run */
+    int32_t lengths[IMQELM_HISTORY]; /* latest trials' lengths, oldest first */
+@KEPT@} imqelm_learner_state;
+
+/* the inverse normal CDF (AS241 PPND7 and a Newton step in the tails, float32) */
+float imqelm_ndtri(float p);
+void imqelm_learner_init(imqelm_learner_state *s, const float *draw);
+int imqelm_learner_act(const imqelm_learner_state *s, const float obs[4], float uniform);
+void imqelm_learner_observe(imqelm_learner_state *s, const float obs[4], int action,
+                            float r_ex, const float next_obs[4], int terminal);
+void imqelm_learner_end_trial(imqelm_learner_state *s);
+int imqelm_learner_needs_redraw(const imqelm_learner_state *s);
+void imqelm_learner_redraw(imqelm_learner_state *s, const float *draw);
+size_t imqelm_learner_state_size(void);
+long imqelm_learner_observe_flops(void);
+
+#endif /* IMQELM_LEARNER_H */
+"""
+
+_TRACE = "    float trace[2 * IMQELM_K2];  /* LSTD(lambda)'s traces: transition, mirror */\n"
+_KEPT = ("    imqelm_nets kept;  /* both ELMs as keep_after steps of a trial left them */\n"
+         "    int32_t has_kept;\n")
+
+
+def header(cfg: IMQELMConfig) -> str:
+    """``learner.h`` for ``cfg``."""
+    _check(cfg)
+    return (_HEADER.replace("@DEFINES@", "\n".join(_defines(cfg)))
+            .replace("@TRACE@", _TRACE if _traced(cfg) else "")
+            .replace("@KEPT@", _KEPT if cfg.keep_after else ""))
+
+
+def source(cfg: IMQELMConfig) -> str:
+    """``learner.c`` for ``cfg``."""
+    _check(cfg)
+    return (learner_c.SOURCE.replace("@ARRAYS@", "\n".join(_arrays(cfg)))
+            .replace("@ACTIVATION@", _C_ACT[cfg.activation])
+            .replace("@FLOPS@", str(observe_flops(cfg))))
+
+
+def write(cfg: IMQELMConfig, folder) -> tuple[Path, Path]:
+    """Writes ``learner.h`` and ``learner.c`` for ``cfg`` into ``folder``."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    h, c = folder / "learner.h", folder / "learner.c"
+    h.write_text(header(cfg))
+    c.write_text(source(cfg))
+    return h, c
+
+
+# ------------------------------------------------------------------ the unit, through ctypes
+
+#: as the NXT unit's (``nxt_flight.CFLAGS``), and no fused multiply-add: the unit rounds
+#: each product, so that its error from JAX's stays at float32 rounding
+CFLAGS = ("-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-ffp-contract=off")
+
+
+def nets_layout(cfg: IMQELMConfig) -> dict[str, tuple[int, tuple[int, ...]]]:
+    """Each ``imqelm_nets`` field's offset (in floats) and shape, in the struct's order."""
+    n, k = cfg.n_hidden, cfg.n_hidden + 1
+    shapes = {"w_q": (OBS_SIZE + 1, n), "b_q": (n,), "q_vec": (2 * k,), "lstd_b": (2 * k,),
+              "lstd_p": (2 * k, 2 * k), "w_a": (OBS_SIZE, n), "b_a": (n,), "beta_a": (k,),
+              "p_a": (k, k)}
+    out, off = {}, 0
+    for name, shape in shapes.items():
+        out[name] = (off, shape)
+        off += int(np.prod(shape))
+    return out
+
+
+def build(cfg: IMQELMConfig, folder) -> Path:
+    """``learner.{h,c}`` for ``cfg`` written into ``folder`` and compiled there (with
+    :data:`CFLAGS`) to ``liblearner.so``."""
+    folder = Path(folder)
+    _, src = write(cfg, folder)
+    cc = next((c for c in ("cc", "gcc", "clang") if shutil.which(c)), None)
+    if cc is None:
+        raise RuntimeError("no C compiler (cc, gcc, clang) found")
+    lib = folder / "liblearner.so"
+    cmd = [cc, *CFLAGS, "-fPIC", "-shared", f"-I{folder}", str(src), "-o", str(lib), "-lm"]
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    if r.returncode:
+        raise RuntimeError(f"{src}: does not compile:\n{r.stderr or r.stdout}")
+    return lib
+
+
+class Unit:
+    """The compiled unit for one config: its state in a buffer, its entry points. A
+    library's path is loaded once a process (dlopen hands back the first load), so each
+    config is built into a folder of its own."""
+
+    def __init__(self, cfg: IMQELMConfig, library):
+        self.cfg = cfg
+        self.lib = lib = ctypes.CDLL(str(library))
+        fp, vp = ctypes.POINTER(ctypes.c_float), ctypes.c_void_p
+        lib.imqelm_learner_state_size.restype = ctypes.c_size_t
+        lib.imqelm_learner_observe_flops.restype = ctypes.c_long
+        lib.imqelm_ndtri.restype = ctypes.c_float
+        lib.imqelm_ndtri.argtypes = [ctypes.c_float]
+        lib.imqelm_learner_init.argtypes = [vp, fp]
+        lib.imqelm_learner_redraw.argtypes = [vp, fp]
+        lib.imqelm_learner_act.argtypes = [vp, fp, ctypes.c_float]
+        lib.imqelm_learner_observe.argtypes = [vp, fp, ctypes.c_int, ctypes.c_float, fp,
+                                               ctypes.c_int]
+        lib.imqelm_learner_end_trial.argtypes = [vp]
+        lib.imqelm_learner_needs_redraw.argtypes = [vp]
+        self.state_size = lib.imqelm_learner_state_size()
+        self.flops = lib.imqelm_learner_observe_flops()
+        self._state = ctypes.create_string_buffer(self.state_size)
+        self._obs, self._next = (ctypes.c_float * 4)(), (ctypes.c_float * 4)()
+        self.layout = nets_layout(cfg)
+
+    def _draw(self, draw):
+        """The draw as contiguous float32 (the caller holds it while C reads the pointer)."""
+        a = np.ascontiguousarray(draw, np.float32)
+        if a.size != draw_size(self.cfg):
+            raise ValueError(f"a hidden draw has {draw_size(self.cfg)} floats, got {a.size}")
+        return a, a.ctypes.data_as(ctypes.POINTER(ctypes.c_float))
+
+    def init(self, draw) -> None:
+        """``imqelm_learner_init`` from a hidden draw (:func:`hidden_draw`)."""
+        a, ptr = self._draw(draw)
+        self.lib.imqelm_learner_init(self._state, ptr)
+
+    def redraw(self, draw) -> None:
+        """``imqelm_learner_redraw``: the kept ELMs if any wait, else the draw."""
+        a, ptr = self._draw(draw)
+        self.lib.imqelm_learner_redraw(self._state, ptr)
+
+    def act(self, obs, uniform: float) -> int:
+        self._obs[:] = [float(v) for v in obs]
+        return self.lib.imqelm_learner_act(self._state, self._obs, float(uniform))
+
+    def observe(self, obs, action: int, r_ex: float, next_obs, terminal: bool) -> None:
+        self._obs[:] = [float(v) for v in obs]
+        self._next[:] = [float(v) for v in next_obs]
+        self.lib.imqelm_learner_observe(self._state, self._obs, int(action), float(r_ex),
+                                        self._next, int(bool(terminal)))
+
+    def end_trial(self) -> None:
+        self.lib.imqelm_learner_end_trial(self._state)
+
+    def needs_redraw(self) -> bool:
+        return bool(self.lib.imqelm_learner_needs_redraw(self._state))
+
+    def nets(self) -> dict[str, np.ndarray]:
+        """A copy of the state's ELMs, by :func:`nets_layout`'s names."""
+        raw = np.frombuffer(self._state.raw, np.float32)
+        return {name: raw[off:off + int(np.prod(shape))].reshape(shape).copy()
+                for name, (off, shape) in self.layout.items()}
+
+    def _tail(self) -> int:
+        """The offset (in floats) of ``sigma``, after the nets and the traces."""
+        off = sum(int(np.prod(s)) for _, s in self.layout.values())
+        return off + (4 * (self.cfg.n_hidden + 1) if _traced(self.cfg) else 0)
+
+    def sigma(self) -> float:
+        return float(np.frombuffer(self._state.raw, np.float32)[self._tail()])
+
+    def counters(self) -> tuple[int, int]:
+        """``(trial_t, t)``: the steps of the trial and of the run."""
+        tail = self._tail()
+        raw = np.frombuffer(self._state.raw, np.float32)[tail + 1:tail + 3]
+        return tuple(int(v) for v in raw.view(np.int32))
+
+    def set_state(self, nets: dict, trace, sigma: float, trial_t: int, t: int) -> None:
+        """Overwrites the ELMs (:func:`nets_layout`'s names), the traces (``critic_lambda``
+        > 0), the noise's std and the counters, so that one step can start from a state
+        the JAX learner reached (the kept copy and the history stay)."""
+        raw = np.frombuffer(self._state, np.float32)
+        for name, (off, shape) in self.layout.items():
+            raw[off:off + int(np.prod(shape))] = np.asarray(nets[name], np.float32).ravel()
+        tail = self._tail()
+        if _traced(self.cfg):
+            raw[tail - 4 * (self.cfg.n_hidden + 1):tail] = np.asarray(trace, np.float32).ravel()
+        raw[tail] = sigma
+        raw[tail + 1:tail + 3] = np.asarray([trial_t, t], np.int32).view(np.float32)
+
+
+def main(argv=None) -> None:
+    """Writes and compiles the unit for a preset's learner and prints its state's RAM and
+    one observe step's flops."""
+    from imqelm_jax import config
+
+    ap = argparse.ArgumentParser(prog="python -m imqelm_jax.export_learner",
+                                 description=main.__doc__)
+    ap.add_argument("out", help="folder for learner.h, learner.c, liblearner.so")
+    ap.add_argument("--preset", default="paper", choices=sorted(config.PRESETS))
+    args = ap.parse_args(argv)
+    cfg = config.preset(args.preset).agent
+    unit = Unit(cfg, build(cfg, args.out))
+    print(f"{args.preset}: n_hidden {cfg.n_hidden}, state {unit.state_size} bytes, "
+          f"{unit.flops} flops per observe step")
+
+
+if __name__ == "__main__":
+    main()
