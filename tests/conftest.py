@@ -99,3 +99,29 @@ def full_disk(monkeypatch):
 
     monkeypatch.setattr(builtins, "open", fake)
     return fill
+
+
+def _synthetic_transitions(cfg, n, seed=0, dtype=None):
+    """``n`` transitions near the upright, in the scaled inputs' range (``cfg.obs_scale``),
+    about one in ten a fall; each next state is the one after unless the transition falls
+    (then a reset). ``dtype`` casts the observations (None: float64)."""
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    sc = np.asarray(cfg.obs_scale)
+    cast = (lambda a: a) if dtype is None else (lambda a: a.astype(dtype))
+    obs, out = rng.uniform(-1, 1, 4) * sc, []
+    for _ in range(n):
+        nxt = obs + rng.normal(0, 0.3, 4) * sc
+        term = bool(rng.random() < 0.1)
+        out.append((cast(obs), int(rng.integers(cfg.n_actions)),
+                    0.0 if abs(nxt[0]) < 0.025 else -1.0, cast(nxt), term))
+        obs = rng.uniform(-1, 1, 4) * sc if term else nxt
+    return out
+
+
+@pytest.fixture
+def transitions():
+    """``transitions(cfg, n, seed=0, dtype=None)``: synthetic learner transitions (the
+    learner tests feed the same ones to two implementations)."""
+    return _synthetic_transitions

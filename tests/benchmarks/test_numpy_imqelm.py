@@ -21,21 +21,6 @@ def _hidden(st) -> N.Hidden:
     return N.Hidden(f(st.q.w), f(st.q.b), f(st.actor.w), f(st.actor.b), f(st.actor.beta[:, 0]))
 
 
-def _transitions(cfg, n, seed=0):
-    """``n`` transitions near the upright, in the scaled inputs' range, about one in ten a
-    fall; each next state is the one after unless the transition falls (then a reset)."""
-    rng = np.random.default_rng(seed)
-    sc = np.asarray(cfg.obs_scale)
-    obs, out = rng.uniform(-1, 1, 4) * sc, []
-    for _ in range(n):
-        nxt = obs + rng.normal(0, 0.3, 4) * sc
-        term = bool(rng.random() < 0.1)
-        out.append((obs, int(rng.integers(cfg.n_actions)),
-                    0.0 if abs(nxt[0]) < 0.025 else -1.0, nxt, term))
-        obs = rng.uniform(-1, 1, 4) * sc if term else nxt
-    return out
-
-
 CONFIGS = {
     "paper": {},
     "plain-rl": {"intrinsic": False},
@@ -61,7 +46,7 @@ CONFIGS = {
 
 @pytest.mark.parametrize("x64", [False, True], ids=["float32", "float64"])
 @pytest.mark.parametrize("name", list(CONFIGS))
-def test_update_matches_imqelm_observe(name, x64):
+def test_update_matches_imqelm_observe(name, x64, transitions):
     # no re-draw: its random layers come from different generators on the two sides
     cfg = dataclasses.replace(I.IMQELMConfig(), reinit_when_stuck=False, **CONFIGS[name])
     with jax.enable_x64(x64):
@@ -72,7 +57,7 @@ def test_update_matches_imqelm_observe(name, x64):
         yes = jnp.asarray(True)
         observe = jax.jit(lambda s, o, a, r, n, d: I.observe(s, o, a, r, n, d, yes, cfg)[0])
         fail = jax.jit(lambda s: I.on_failure(s, yes, cfg))
-        for obs, a, r, nxt, term in _transitions(cfg, 50):
+        for obs, a, r, nxt, term in transitions(cfg, 50):
             st = observe(st, jnp.asarray(obs, dt), jnp.asarray(a), jnp.asarray(r, dt),
                          jnp.asarray(nxt, dt), jnp.asarray(term))
             ag.observe(obs, a, r, nxt, term)
@@ -235,14 +220,14 @@ def test_actor_obs_scale_is_the_action_elms_input():
     np.testing.assert_array_equal(ag.q_features(obs[0], 0.5), same.q_features(obs[0], 0.5))
 
 
-def test_a_stall_redraws_both_elms_as_imqelm():
+def test_a_stall_redraws_both_elms_as_imqelm(transitions):
     """After a stall the NumPy learner re-draws both ELMs, as ``imqelm.redraw`` does (the
     new draws come from another generator, so only the change is compared)."""
     cfg = I.IMQELMConfig(stuck_history=2, stuck_diff=10)
     st = I.init(jax.random.PRNGKey(3), cfg)
     ag = N.Agent(cfg, _hidden(st))
     yes = jnp.asarray(True)
-    for obs, a, r, nxt, _ in _transitions(cfg, 6):
+    for obs, a, r, nxt, _ in transitions(cfg, 6):
         st = I.observe(st, jnp.asarray(obs, jnp.float32), jnp.asarray(a),
                        jnp.asarray(r, jnp.float32), jnp.asarray(nxt, jnp.float32),
                        jnp.asarray(False), yes, cfg)[0]

@@ -273,26 +273,11 @@ VARIANTS = {
 }
 
 
-def _transitions(cfg, n, seed):
-    """``n`` transitions near the upright in the scaled inputs' range, one in ten a fall
-    (as tests/benchmarks/test_numpy_imqelm.py makes them), float32."""
-    rng = np.random.default_rng(seed)
-    sc = np.asarray(cfg.obs_scale)
-    obs, out = rng.uniform(-1, 1, 4) * sc, []
-    for _ in range(n):
-        nxt = obs + rng.normal(0, 0.3, 4) * sc
-        term = bool(rng.random() < 0.1)
-        out.append((obs.astype(np.float32), int(rng.integers(cfg.n_actions)),
-                    0.0 if abs(nxt[0]) < 0.025 else -1.0, nxt.astype(np.float32), term))
-        obs = rng.uniform(-1, 1, 4) * sc if term else nxt
-    return out
-
-
 @pytest.mark.parametrize("name", list(VARIANTS))
-def test_variants_step_as_the_jax_learner(name, tmp_path):
+def test_variants_step_as_the_jax_learner(name, tmp_path, transitions):
     cfg = dataclasses.replace(config.preset("paper").agent, reinit_when_stuck=False,
                               **VARIANTS[name])
     unit = E.Unit(cfg, E.build(cfg, tmp_path))
-    one, differ = _one_steps(cfg, unit, _transitions(cfg, 300, seed=2), {}, seed=2)
+    one, differ = _one_steps(cfg, unit, transitions(cfg, 300, seed=2, dtype=np.float32), {}, seed=2)
     assert np.all(one.max(0) < [1e-4, 1e-5]), one.max(0)
     assert differ <= 1, differ
