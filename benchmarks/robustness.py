@@ -341,6 +341,16 @@ LQR = "lqr"
 LQR_CLIPPED = "lqr-clipped"
 
 
+def outcome_rows(res) -> dict:
+    """An Outcome's entries of robustness.json: the per-condition summary and, per
+    evaluated controller and condition, the trials that balanced and that ended on NaN."""
+    from imqelm_jax import robustness as rb
+
+    return {"rows": rb.summarize(res),
+            "per_controller_balanced": np.asarray(res.success).sum(-1).tolist(),
+            "per_controller_nonfinite": np.asarray(res.nonfinite).sum(-1).tolist()}
+
+
 def learner_force_range(cfg) -> float:
     """The largest |force level| of ``cfg``'s learner (1: the whole range, or a learner
     without levels)."""
@@ -460,10 +470,7 @@ def main(argv=None) -> int:
             "n_evaluated": int(idx.size),
             "run_indices": idx.tolist(),
             "eval_s": time.perf_counter() - t1,
-            "rows": rb.summarize(res),
-            # per evaluated controller and condition: trials that balanced / ended on NaN
-            "per_controller_balanced": np.asarray(res.success).sum(-1).tolist(),
-            "per_controller_nonfinite": np.asarray(res.nonfinite).sum(-1).tolist(),
+            **outcome_rows(res),
         }
     if not args.no_lqr:
         log(f"{LQR}: the reference LQR under {len(cases)} conditions x {opts['lqr_trials']} "
@@ -482,9 +489,7 @@ def main(argv=None) -> int:
             "n_runs": 1, "n_trained_successes": 1, "n_evaluated": 1, "run_indices": [0],
             "n_trials": opts["lqr_trials"],
             "eval_s": time.perf_counter() - t1,
-            "rows": rb.summarize(res),
-            "per_controller_balanced": np.asarray(res.success).sum(-1).tolist(),
-            "per_controller_nonfinite": np.asarray(res.nonfinite).sum(-1).tolist(),
+            **outcome_rows(res),
         }
         clip = learner_force_range(first.cfg)
         if clip < 1.0:
@@ -492,12 +497,10 @@ def main(argv=None) -> int:
             t1 = time.perf_counter()
             _, res = evaluate_lqr(first.cfg, cases, opts, spec, clip=clip)
             doc["algorithms"][LQR_CLIPPED] = {
-                **{k: v for k, v in doc["algorithms"][LQR].items() if k != "rows"},
+                **doc["algorithms"][LQR],
                 "clip_level": clip,
                 "eval_s": time.perf_counter() - t1,
-                "rows": rb.summarize(res),
-                "per_controller_balanced": np.asarray(res.success).sum(-1).tolist(),
-                "per_controller_nonfinite": np.asarray(res.nonfinite).sum(-1).tolist(),
+                **outcome_rows(res),
             }
     doc["fractions"] = fractions(doc)
     if motor_model:  # the robot as built: a controller to deploy, judged by its targets

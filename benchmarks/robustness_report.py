@@ -42,6 +42,16 @@ def _ci(row: dict):
     return row.get("ci95_two_way_bootstrap") or row["ci95_wilson"]
 
 
+def _text_table(cols: list[str], rows: list[list[str]]) -> list[str]:
+    """The header, its rule and the rows, each column padded to its widest cell."""
+    widths = [max(len(col), *(len(r[i]) for r in rows)) for i, col in enumerate(cols)]
+
+    def line(cells):
+        return "  ".join(x.ljust(w) for x, w in zip(cells, widths, strict=True))
+
+    return [line(cols), line(["-" * w for w in widths])] + [line(r) for r in rows]
+
+
 def format_table(doc: dict) -> str:
     algos = list(doc["algorithms"])
     learners = {a: r for a, r in doc["algorithms"].items() if not r.get("reference")}
@@ -70,13 +80,10 @@ def format_table(doc: dict) -> str:
                 cell += f" NaN {r['n_nonfinite']}"
             cells.append(cell)
         rows.append(cells)
-    widths = [max(len(col), *(len(r[i]) for r in rows)) for i, col in enumerate(cols)]
-    line = lambda cells: "  ".join(x.ljust(w) for x, w in zip(cells, widths, strict=True))  # noqa: E731
     tail = ["", chatter_table(doc)]
     if doc.get("targets"):
         tail += ["", targets_table(doc)]
-    return "\n".join([head, line(cols), line(["-" * w for w in widths])]
-                      + [line(r) for r in rows] + tail)
+    return "\n".join([head, *_text_table(cols, rows), *tail])
 
 
 #: the deployment targets of a controller for the robot as built (env ``nxtway``): the
@@ -132,15 +139,12 @@ def targets_table(doc: dict) -> str:
     cols = ["algorithm", "target of", "target", "measured", "met"]
     cells = [[t["algorithm"], t["what"], t["target"], t["measured"],
               "yes" if t["met"] else "NO"] for t in rows]
-    widths = [max(len(col), *(len(r[i]) for r in cells)) for i, col in enumerate(cols)]
-    line = lambda c: "  ".join(x.ljust(w) for x, w in zip(c, widths, strict=True))  # noqa: E731
     tally = []
     for a in dict.fromkeys(t["algorithm"] for t in rows):
         mine = [t for t in rows if t["algorithm"] == a]
         tally.append(f"{a}: {sum(t['met'] for t in mine)} of {len(mine)} targets met")
-    return "\n".join(["Deployment targets (the robot as built)", line(cols),
-                      line(["-" * w for w in widths])] + [line(r) for r in cells]
-                     + ["; ".join(tally)])
+    return "\n".join(["Deployment targets (the robot as built)", *_text_table(cols, cells),
+                      "; ".join(tally)])
 
 
 def chatter_table(doc: dict) -> str:
@@ -163,11 +167,9 @@ def chatter_table(doc: dict) -> str:
             cells.append("-" if v is None or not math.isfinite(v) else
                          f"{v:.4g} [{lo:.4g}, {hi:.4g}]")
         rows.append(cells)
-    widths = [max(len(col), *(len(r[i]) for r in rows)) for i, col in enumerate(cols)]
-    line = lambda cells: "  ".join(x.ljust(w) for x, w in zip(cells, widths, strict=True))  # noqa: E731
     label = conds[k].get("label", "nominal") if conds else "nominal"
-    return "\n".join([f"Chatter on {label}, over the balanced trials (medians)", line(cols),
-                      line(["-" * w for w in widths])] + [line(r) for r in rows])
+    return "\n".join([f"Chatter on {label}, over the balanced trials (medians)",
+                      *_text_table(cols, rows)])
 
 
 def _condition_list(doc: dict) -> list[dict]:

@@ -35,13 +35,11 @@ from __future__ import annotations
 
 import argparse
 import ctypes
-import shutil
-import subprocess
 from pathlib import Path
 
 import numpy as np
 
-from imqelm_jax import learner_c
+from imqelm_jax import cbuild, learner_c
 from imqelm_jax.imqelm_config import OBS_SIZE, IMQELMConfig, validate
 
 #: the action ELM's hidden thresholds' range (``imqelm.ACTOR_BIAS_RANGE``; restated so that
@@ -283,14 +281,13 @@ def build(cfg: IMQELMConfig, folder) -> Path:
     :data:`CFLAGS`) to ``liblearner.so``."""
     folder = Path(folder)
     _, src = write(cfg, folder)
-    cc = next((c for c in ("cc", "gcc", "clang") if shutil.which(c)), None)
+    cc = cbuild.compiler()
     if cc is None:
         raise RuntimeError("no C compiler (cc, gcc, clang) found")
     lib = folder / "liblearner.so"
-    cmd = [cc, *CFLAGS, "-fPIC", "-shared", f"-I{folder}", str(src), "-o", str(lib), "-lm"]
-    r = subprocess.run(cmd, capture_output=True, text=True)
-    if r.returncode:
-        raise RuntimeError(f"{src}: does not compile:\n{r.stderr or r.stdout}")
+    err = cbuild.shared_library(cc, src, lib, [folder], CFLAGS)
+    if err is not None:
+        raise RuntimeError(f"{src}: does not compile:\n{err}")
     return lib
 
 

@@ -24,8 +24,6 @@ from __future__ import annotations
 import argparse
 import ctypes
 import json
-import shutil
-import subprocess
 import sys
 import tempfile
 from pathlib import Path
@@ -36,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs import nxt_raw, twip
-from imqelm_jax import export_nxt, lqr, numpy_controller, nxt_io
+from imqelm_jax import cbuild, export_nxt, lqr, numpy_controller, nxt_io
 
 #: the flags the unit is built with here and in the tests (docs/export.md)
 CFLAGS = ("-std=c99", "-O2", "-Wall", "-Wextra", "-Werror")
@@ -51,14 +49,6 @@ class FlightError(Exception):
     """A problem with the export folder or the compiler; the message names it."""
 
 
-def compiler() -> str | None:
-    """The system C compiler (``cc``, ``gcc`` or ``clang``), or None."""
-    for name in ("cc", "gcc", "clang"):
-        if shutil.which(name):
-            return name
-    return None
-
-
 def build_library(folder, out_dir) -> Path:
     """``controller_nxt.c`` of the export ``folder`` compiled to a shared library in
     ``out_dir`` (with :data:`CFLAGS`)."""
@@ -67,16 +57,15 @@ def build_library(folder, out_dir) -> Path:
         if not (folder / name).is_file():
             raise FlightError(f"{folder / name}: missing (export a controller trained on "
                               "nxtway: python -m imqelm_jax.export)")
-    cc = compiler()
+    cc = cbuild.compiler()
     if cc is None:
         raise FlightError("no C compiler (cc, gcc, clang) found; pass --twin")
     src, lib = out_dir / "probe.c", out_dir / "libcontroller_nxt.so"
     src.write_text(_PROBE)
-    cmd = [cc, *CFLAGS, "-fPIC", "-shared", f"-I{folder}", str(src), "-o", str(lib), "-lm"]
-    r = subprocess.run(cmd, capture_output=True, text=True)
-    if r.returncode:
+    err = cbuild.shared_library(cc, src, lib, [folder], CFLAGS)
+    if err is not None:
         raise FlightError(f"{folder / 'controller_nxt.c'}: does not compile: "
-                          f"{(r.stderr or r.stdout).strip().splitlines()[0]}")
+                          f"{(err.splitlines() or [''])[0]}")
     return lib
 
 
@@ -325,7 +314,7 @@ def main(argv=None) -> int:
                 doc = lqr_doc(doc["env"] if doc else None)
                 folder = write_lqr_unit(doc, Path(tmp) / "lqr")
             policy = "the LQR" if a.lqr else "the exported controller"
-            if a.twin or compiler() is None:
+            if a.twin or cbuild.compiler() is None:
                 unit, what = TwinUnit(doc), f"JAX twin (imqelm_jax.nxt_io), {policy},"
             else:
                 unit = CUnit(build_library(folder, tmp))

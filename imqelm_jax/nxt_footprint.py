@@ -24,6 +24,8 @@ import sys
 import tempfile
 from pathlib import Path
 
+from imqelm_jax import cbuild
+
 #: the NXT's CPU (AT91SAM7S256: ARM7TDMI, no FPU)
 ARM_FLAGS = ("-mcpu=arm7tdmi", "-mthumb", "-msoft-float")
 
@@ -126,7 +128,7 @@ def footprint(folder) -> dict:
     """Everything above that this host's tools can measure."""
     out = {}
     with tempfile.TemporaryDirectory() as tmp:
-        cc = next((c for c in ("cc", "gcc", "clang") if shutil.which(c)), None)
+        cc = cbuild.compiler()
         if cc and shutil.which("size"):
             (Path(tmp) / "host").mkdir()
             out["host"] = measure_target(folder, cc, "size", work=Path(tmp) / "host")

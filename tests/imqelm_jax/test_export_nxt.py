@@ -14,11 +14,11 @@ import numpy as np
 import pytest
 
 from envs import nxt_raw, twip
+from imqelm_jax import cbuild, nxt_flight, nxt_footprint, nxt_io
 from imqelm_jax import export as X
 from imqelm_jax import numpy_controller as nc
-from imqelm_jax import nxt_flight, nxt_footprint, nxt_io
 
-pytestmark = pytest.mark.skipif(nxt_flight.compiler() is None, reason="no C compiler")
+pytestmark = pytest.mark.skipif(cbuild.compiler() is None, reason="no C compiler")
 STEPS = 15000
 
 
