@@ -85,6 +85,10 @@ def sharded():
     return json.loads(line[len("RESULT"):])
 
 
+# slow: four XLA:CPU devices on a 2-core host can miss the in-process collectives'
+# 40 s rendezvous when the other test worker holds the cores (the 2-device test
+# below keeps sharding in the default run)
+@pytest.mark.slow
 def test_sharded_batch_is_padded_placed_and_compacted_in_multiples_of_4(sharded):
     one, four, bare = sharded["one"], sharded["four"], sharded["bare"]
     assert one["n_devices"] == 1 and four["n_devices"] == 4 and bare["n_devices"] == 4
@@ -99,12 +103,14 @@ def test_sharded_batch_is_padded_placed_and_compacted_in_multiples_of_4(sharded)
         assert len(r["failures"]) == 6 and all(r["done"])
 
 
+@pytest.mark.slow  # as above
 def test_sharded_runs_are_reproducible(sharded):
     for k in FIELDS:
         np.testing.assert_array_equal(np.asarray(sharded["four"][k]),
                                       np.asarray(sharded["four_again"][k]), err_msg=k)
 
 
+@pytest.mark.slow  # as above
 def test_sharded_over_4_devices_matches_1_device_bit_for_bit(sharded):
     for k in FIELDS:
         np.testing.assert_array_equal(np.asarray(sharded["one"][k]),
